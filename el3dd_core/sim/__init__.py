@@ -1,0 +1,1 @@
+"""The desk: a CALVIN-compatible pybullet environment built from primitives and the Franka Panda."""

@@ -1,0 +1,250 @@
+"""A scripted expert for the 34 CALVIN tasks on the desk.
+
+The expert reads privileged state (block poses, joint values) and drives the same ``step()`` a
+policy uses, with absolute TCP targets interpolated at <= 1.2 cm and <= 0.06 rad per 30 Hz step,
+so every recorded motion is smooth and physically executed: grasps hold by finger friction,
+doors and the drawer are moved by grasping their knobs, the button is pressed, the switch is
+grasped and slid along its axis.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from el3dd_core.sim import layout as L
+from el3dd_core.sim.desk_env import DeskEnv
+
+MAX_STEP_POS = 0.012
+MAX_STEP_ROT = 0.06
+NEUTRAL_YAW = np.pi / 2
+OPEN, CLOSE = 1.0, -1.0
+
+
+def down_quat(yaw: float) -> Rotation:
+    """Hand pointing down (-z) with the fingers closing along (cos(yaw - pi/2), sin(yaw - pi/2))."""
+    return Rotation.from_euler("z", yaw) * Rotation.from_euler("x", np.pi)
+
+
+def grasp_yaw(block_yaw: float) -> float:
+    """Hand yaw that closes the fingers across the block's short (local y) axis, nearest neutral."""
+    candidates = [block_yaw + k * np.pi for k in range(-3, 4)]
+    return min(candidates, key=lambda y: abs(y - NEUTRAL_YAW))
+
+
+class Expert:
+    """``run(env, task)`` executes one task; ``actions(env, task)`` yields its absolute actions."""
+
+    def __init__(self, env: DeskEnv):
+        self.env = env
+        self._gripper = OPEN
+
+    # --------------------------------------------------------------- primitives
+    def _tcp(self) -> tuple[np.ndarray, Rotation]:
+        obs = self.env.robot_obs()
+        return obs[:3].copy(), Rotation.from_euler("xyz", obs[3:6])
+
+    def move(self, pos, rot: Rotation, gripper: float | None = None, settle: int = 3) -> Iterator[tuple]:
+        """Straight-line, constant-speed motion to (pos, rot), then a few settling steps."""
+        g = self._gripper if gripper is None else gripper
+        self._gripper = g
+        start_pos = np.asarray(self.env.target_pos, dtype=float)
+        start_rot = Rotation.from_euler("xyz", self.env.target_euler)
+        pos = np.asarray(pos, dtype=float)
+        angle = (rot * start_rot.inv()).magnitude()
+        n = int(max(np.ceil(np.linalg.norm(pos - start_pos) / MAX_STEP_POS), np.ceil(angle / MAX_STEP_ROT), 1))
+        slerp = Slerp([0.0, 1.0], Rotation.concatenate([start_rot, rot]))
+        for i in range(1, n + 1):
+            t = i / n
+            s = 0.5 - 0.5 * np.cos(np.pi * t)  # smooth start and stop
+            yield (start_pos + s * (pos - start_pos), slerp([s])[0].as_euler("xyz"), (g,))
+        for _ in range(settle):
+            yield (pos, rot.as_euler("xyz"), (g,))
+
+    def gripper(self, g: float, steps: int = 12) -> Iterator[tuple]:
+        self._gripper = g
+        pos = np.asarray(self.env.target_pos, dtype=float)
+        euler = np.asarray(self.env.target_euler, dtype=float)
+        for _ in range(steps):
+            yield (pos, euler, (g,))
+
+    # --------------------------------------------------------------- state
+    def block(self, color: str) -> tuple[np.ndarray, float]:
+        s = self.env.snapshot().blocks[color]
+        return s.pos.copy(), float(Rotation.from_quat(s.quat_xyzw).as_euler("xyz")[2])
+
+    def knob(self, link: str) -> np.ndarray:
+        import pybullet as pb
+
+        c, t = self.env.client, self.env.bodies.table
+        pos, quat = pb.getLinkState(t, self.env.bodies.links[link], computeForwardKinematics=1, physicsClientId=c)[4:6]
+        box = L.DOOR[1] if link == "slide_link" else L.DRAWER[5] if link == "drawer_link" else L.SWITCH[0]
+        rot = np.asarray(pb.getMatrixFromQuaternion(quat)).reshape(3, 3)
+        return np.asarray(pos) + rot @ np.asarray(box.center)
+
+    # --------------------------------------------------------------- skills
+    def pick(self, color: str, lift: float = 0.1) -> Iterator[tuple]:
+        pos, yaw = self.block(color)
+        rot = down_quat(grasp_yaw(yaw))
+        grasp = pos + np.array([0.0, 0.0, 0.004])
+        yield from self.move(grasp + [0, 0, 0.1], rot, OPEN)
+        yield from self.move(grasp, rot)
+        yield from self.gripper(CLOSE)
+        yield from self.move(grasp + [0, 0, lift], rot, settle=6)
+
+    def release_and_retreat(self, up: float = 0.1) -> Iterator[tuple]:
+        yield from self.gripper(OPEN, steps=10)
+        pos = np.asarray(self.env.target_pos) + [0, 0, up]
+        yield from self.move(pos, Rotation.from_euler("xyz", self.env.target_euler))
+
+    def place_at(self, spot: np.ndarray, drop: float = 0.008) -> Iterator[tuple]:
+        rot = Rotation.from_euler("xyz", self.env.target_euler)
+        yield from self.move(np.asarray(spot) + [0, 0, 0.1], rot)
+        yield from self.move(np.asarray(spot) + [0, 0, drop], rot, settle=4)
+        yield from self.release_and_retreat()
+
+    def slide_knob(self, link: str, delta: np.ndarray, approach_yaw: float = NEUTRAL_YAW) -> Iterator[tuple]:
+        knob = self.knob(link)
+        rot = down_quat(approach_yaw)
+        yield from self.move(knob + [0, 0, 0.08], rot, OPEN)
+        yield from self.move(knob + [0, 0, 0.002], rot)
+        yield from self.gripper(CLOSE)
+        yield from self.move(knob + delta, rot, settle=6)
+        yield from self.gripper(OPEN, steps=8)
+        yield from self.move(knob + delta + [0, 0, 0.08], rot)
+
+    def push(self, color: str, dx: float) -> Iterator[tuple]:
+        pos, yaw = self.block(color)
+        hx, hy, _ = L.BLOCK_HALF_EXTENTS[color]
+        reach = abs(hx * np.cos(yaw)) + abs(hy * np.sin(yaw))
+        side = -np.sign(dx)
+        rot = down_quat(0.0)  # fingers closing along y: the fingers' broad side faces the block
+        start = pos + [side * (reach + 0.025), 0.0, 0.0]
+        start[2] = pos[2] + 0.002
+        yield from self.move(start + [0, 0, 0.08], rot, CLOSE)
+        yield from self.move(start, rot)
+        yield from self.move(start + [dx, 0, 0], rot, settle=4)
+        yield from self.move(start + [dx - side * 0.03, 0, 0.0], rot, settle=1)
+        yield from self.move(start + [dx - side * 0.03, 0, 0.1], rot)
+
+    def rotate(self, color: str, angle: float) -> Iterator[tuple]:
+        yield from self.pick(color, lift=0.02)
+        rot = Rotation.from_euler("z", angle) * Rotation.from_euler("xyz", self.env.target_euler)
+        pos = np.asarray(self.env.target_pos)
+        yield from self.move(pos, rot)
+        yield from self.move(pos - [0, 0, 0.016], rot, settle=3)
+        yield from self.release_and_retreat()
+
+    def press_button(self) -> Iterator[tuple]:
+        top = np.array([L.BUTTON_ORIGIN[0], L.BUTTON_ORIGIN[1], L.BUTTON_ORIGIN[2] + 0.03])
+        rot = down_quat(NEUTRAL_YAW)
+        yield from self.move(top + [0, 0, 0.08], rot, CLOSE)
+        yield from self.move(top + [0, 0, -0.012], rot, settle=6)
+        yield from self.move(top + [0, 0, 0.08], rot)
+
+    def toggle_switch(self, on: bool) -> Iterator[tuple]:
+        axis = np.asarray(L.SWITCH_AXIS)
+        travel = (L.SWITCH_RANGE[1] + 0.01) if on else -(L.SWITCH_RANGE[1] + 0.01)
+        yield from self.slide_knob("switch_link", axis * travel, approach_yaw=NEUTRAL_YAW)
+
+    # --------------------------------------------------------------- tasks
+    def held_block(self) -> str | None:
+        snap = self.env.snapshot()
+        for color, b in snap.blocks.items():
+            if snap.robot_uid in {u for u, _ in b.contacts}:
+                return color
+        return None
+
+    def actions(self, task: str) -> Iterator[tuple]:
+        env = self.env
+        parts = task.split("_")
+        if task.startswith("rotate_"):
+            yield from self.rotate(parts[1], -np.pi / 2 if parts[-1] == "right" else np.pi / 2)
+        elif task.startswith("push_into_drawer"):
+            yield from self.push_into_drawer()
+        elif task.startswith("push_"):
+            yield from self.push(parts[1], 0.13 if parts[-1] == "right" else -0.13)
+        elif task in ("move_slider_left", "move_slider_right"):
+            d = L.SLIDER_RANGE[1] + 0.01
+            yield from self.slide_knob("slide_link", np.array([-d if task.endswith("left") else d, 0, 0]))
+        elif task in ("open_drawer", "close_drawer"):
+            d = L.DRAWER_RANGE[1] + 0.005
+            yield from self.slide_knob("drawer_link", np.array([0, -d if task == "open_drawer" else d, 0]))
+        elif task.startswith("lift_"):
+            yield from self.pick(parts[1])
+        elif task == "place_in_slider":
+            open_half = "slider_left" if env.joint_value("slide_link") < 0.14 else "slider_right"
+            spot = np.array(getattr(L.DESK_SPOTS, f"block_{open_half}"))
+            yield from self.place_at(spot + [0, 0, 0.004])
+        elif task == "place_in_drawer":
+            d = env.joint_value("drawer_link")
+            spot = np.array([L.DRAWER_ORIGIN[0], L.DRAWER_ORIGIN[1] - d - 0.06, 0.30 + 0.024])
+            yield from self.place_at(spot)
+        elif task == "stack_block":
+            held = self.held_block()
+            others = [c for c in ("red", "blue", "pink") if c != held and self._on_table(c)]
+            pos, _ = self.block(others[0])
+            yield from self.place_at(pos + [0, 0, 0.044])
+        elif task == "unstack_block":
+            top = self._top_block()
+            yield from self.pick(top, lift=0.06)
+            free = self._free_table_spot()
+            yield from self.place_at(free + [0, 0, 0.004])
+        elif task in ("turn_on_lightbulb", "turn_off_lightbulb"):
+            yield from self.toggle_switch(task == "turn_on_lightbulb")
+        elif task in ("turn_on_led", "turn_off_led"):
+            yield from self.press_button()
+        else:
+            raise ValueError(f"unknown task {task!r}")
+
+    def _on_table(self, color: str) -> bool:
+        snap = self.env.snapshot()
+        return (snap.table_uid, snap.table_links["base_link"]) in snap.blocks[color].contacts
+
+    def _top_block(self) -> str:
+        snap = self.env.snapshot()
+        uids = {b.uid for b in snap.blocks.values()}
+        for color, b in snap.blocks.items():
+            contacts = {u for u, _ in b.contacts}
+            if contacts & uids and not (contacts - uids - {snap.robot_uid}):
+                return color
+        raise RuntimeError("no stacked block to unstack")
+
+    def _free_table_spot(self) -> np.ndarray:
+        snap = self.env.snapshot()
+        candidates = [np.array([x, y, L.TABLE_TOP_Z + 0.02]) for x in (0.05, 0.14, 0.23, 0.32, -0.02) for y in (-0.12, -0.06, -0.18)]
+        occupied = [b.pos for b in snap.blocks.values()]
+        return max(candidates, key=lambda p: min(np.linalg.norm(p[:2] - o[:2]) for o in occupied))
+
+    def push_into_drawer(self) -> Iterator[tuple]:
+        snap = self.env.snapshot()
+        color = next(c for c in ("red", "blue", "pink") if (snap.table_uid, snap.table_links["base_link"]) in snap.blocks[c].contacts)
+        pos, _ = self.block(color)
+        target_x = np.clip(pos[0], L.DRAWER_ORIGIN[0] - 0.08, L.DRAWER_ORIGIN[0] + 0.08)
+        rot = down_quat(NEUTRAL_YAW)  # fingers closing along x: broad side faces -y
+        behind = np.array([pos[0], pos[1] + 0.05, pos[2] + 0.002])
+        yield from self.move(behind + [0, 0, 0.08], rot, CLOSE)
+        yield from self.move(behind, rot)
+        if abs(target_x - pos[0]) > 0.01:  # first line the block up with the drawer
+            yield from self.move(behind + [0, -0.04, 0], rot)
+        end = np.array([target_x, -0.30, pos[2] + 0.002])
+        yield from self.move(end, rot, settle=10)
+        yield from self.move(end + [0, 0.03, 0.12], rot, settle=20)
+
+    def run(self, task: str, max_steps: int = 360, render=()) -> tuple[bool, int]:
+        """Execute ``task``; True when the oracle sees it done within ``max_steps``."""
+        from el3dd_core.tasks.oracle import completed_tasks
+
+        start = self.env.snapshot()
+        steps = 0
+        self._gripper = self.env.gripper_action
+        for action in self.actions(task):
+            _, _, _, info = self.env.step(action, render=render)
+            steps += 1
+            if task in completed_tasks(start, info["snapshot"], [task]):
+                return True, steps
+            if steps >= max_steps:
+                break
+        return False, steps

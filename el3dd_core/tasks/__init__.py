@@ -1,0 +1,1 @@
+"""CALVIN's 34 tasks: symbolic model (chains, initial states), physical oracle, instructions."""
