@@ -105,7 +105,10 @@ class DeskEnv:
         self.target_euler = np.array(pb.getEulerFromQuaternion(tcp[5]))
         self._command_arm(self.target_pos, self.target_euler)
         self._command_gripper(self.gripper_action)
-        pb.performCollisionDetection(physicsClientId=c)
+        # Two physics ticks (8 ms) fill the contact manifolds the oracle's start snapshot needs:
+        # after a teleport the broadphase only pairs the bodies on the tick after.
+        for _ in range(2):
+            pb.stepSimulation(physicsClientId=c)
         return self.get_obs(render)
 
     @staticmethod

@@ -99,9 +99,14 @@ class Expert:
         pos = np.asarray(self.env.target_pos) + [0, 0, up]
         yield from self.move(pos, Rotation.from_euler("xyz", self.env.target_euler))
 
+    CARRY_Z = 0.66  # a held block clears the sliding door (top at 0.60) at this TCP height
+
     def place_at(self, spot: np.ndarray, drop: float = 0.008) -> Iterator[tuple]:
         rot = Rotation.from_euler("xyz", self.env.target_euler)
-        yield from self.move(np.asarray(spot) + [0, 0, 0.1], rot)
+        here = np.asarray(self.env.target_pos, dtype=float)
+        carry = max(self.CARRY_Z, spot[2] + 0.1)
+        yield from self.move([here[0], here[1], carry], rot, settle=1)
+        yield from self.move([spot[0], spot[1], carry], rot)
         yield from self.move(np.asarray(spot) + [0, 0, drop], rot, settle=4)
         yield from self.release_and_retreat()
 
@@ -157,9 +162,14 @@ class Expert:
                 return color
         return None
 
+    SAFE_Z = 0.56
+
     def actions(self, task: str) -> Iterator[tuple]:
         env = self.env
         parts = task.split("_")
+        pos = np.asarray(env.target_pos, dtype=float)
+        if pos[2] < self.SAFE_Z - 0.02:  # leave the previous task's end pose upwards first
+            yield from self.move([pos[0], pos[1], self.SAFE_Z], Rotation.from_euler("xyz", env.target_euler), settle=1)
         if task.startswith("rotate_"):
             yield from self.rotate(parts[1], -np.pi / 2 if parts[-1] == "right" else np.pi / 2)
         elif task.startswith("push_into_drawer"):
@@ -185,6 +195,8 @@ class Expert:
         elif task == "stack_block":
             held = self.held_block()
             others = [c for c in ("red", "blue", "pink") if c != held and self._on_table(c)]
+            if not others:
+                raise RuntimeError(f"stack_block: no block rests on the table besides the held {held}")
             pos, _ = self.block(others[0])
             yield from self.place_at(pos + [0, 0, 0.044])
         elif task == "unstack_block":
@@ -200,8 +212,9 @@ class Expert:
             raise ValueError(f"unknown task {task!r}")
 
     def _on_table(self, color: str) -> bool:
-        snap = self.env.snapshot()
-        return (snap.table_uid, snap.table_links["base_link"]) in snap.blocks[color].contacts
+        """Resting on the table top (by geometry: contacts may include the button or another block)."""
+        b = self.env.snapshot().blocks[color]
+        return abs(b.pos[2] - (L.TABLE_TOP_Z + 0.02)) < 0.01 and b.pos[1] < 0.02
 
     def _top_block(self) -> str:
         snap = self.env.snapshot()
@@ -220,7 +233,7 @@ class Expert:
 
     def push_into_drawer(self) -> Iterator[tuple]:
         snap = self.env.snapshot()
-        color = next(c for c in ("red", "blue", "pink") if (snap.table_uid, snap.table_links["base_link"]) in snap.blocks[c].contacts)
+        color = next(c for c in ("red", "blue", "pink") if self._on_table(c))
         pos, _ = self.block(color)
         target_x = np.clip(pos[0], L.DRAWER_ORIGIN[0] - 0.08, L.DRAWER_ORIGIN[0] + 0.08)
         rot = down_quat(NEUTRAL_YAW)  # fingers closing along x: broad side faces -y

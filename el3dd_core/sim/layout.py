@@ -39,8 +39,8 @@ DESK_SPOTS = SceneSpots(
         -1.21779124, 1.03987629, 2.11978254, -2.34205014, -0.87015899, 1.64119093, 0.55344928, 1.0,
     ),
     block_table=((0.05, -0.12, TABLE_TOP_Z + 0.02), (0.23, -0.12, TABLE_TOP_Z + 0.02)),
-    block_slider_left=(-0.2408, 0.0924, TABLE_TOP_Z + 0.021),
-    block_slider_right=(0.0703, 0.0924, TABLE_TOP_Z + 0.021),
+    block_slider_left=(-0.2408, 0.0924, TABLE_TOP_Z + 0.02),
+    block_slider_right=(0.0703, 0.0924, TABLE_TOP_Z + 0.02),
 )
 
 
@@ -67,18 +67,18 @@ TABLE_BASE = [
     Box((-0.43, 0.12, 0.6), (0.01, 0.09, 0.16), DARK),  # cabinet left wall
     Box((0.25, 0.12, 0.6), (0.01, 0.09, 0.16), DARK),  # cabinet right wall
     Box((-0.09, 0.205, 0.6), (0.35, 0.01, 0.16), DARK),  # cabinet back wall
-    Box((-0.09, 0.12, 0.77), (0.35, 0.095, 0.01), WOOD),  # cabinet roof
-    Box((0.37, 0.20, 0.53), (0.10, 0.01, 0.09), DARK),  # switch panel
+    Box((-0.09, 0.18, 0.77), (0.35, 0.035, 0.01), WOOD),  # cabinet top ledge (open above the shelf front)
+    Box((0.34, 0.05, 0.53), (0.08, 0.01, 0.09), DARK),  # switch panel
     Box((0.37, 0.1, TABLE_TOP_Z - 0.02), (0.10, 0.06, 0.02), WOOD),  # table top under the switch
     Box((-0.34, -0.46, 0.12), (0.1, 0.1, 0.12), GREY, False),  # robot pedestal (visual only)
 ]
 # The shelf the sliding door covers (CALVIN's "plank_link"); top at table height.
 SHELF = [Box((-0.09, 0.115, TABLE_TOP_Z - 0.01), (0.34, 0.085, 0.01), WOOD)]
 # Sliding door: joint 0 -> covers the right half; joint 0.28 -> covers the left half.
-DOOR_ORIGIN = (0.07, 0.015, 0.605)
+DOOR_ORIGIN = (0.07, 0.015, 0.525)
 DOOR = [
-    Box((0.0, 0.0, 0.0), (0.165, 0.008, 0.155), (0.75, 0.6, 0.45, 1.0)),
-    Box((0.0, -0.028, -0.07), (0.015, 0.02, 0.015), GREY),  # knob
+    Box((0.0, 0.0, 0.0), (0.165, 0.008, 0.075), (0.75, 0.6, 0.45, 1.0)),
+    Box((0.0, -0.028, 0.0), (0.015, 0.02, 0.015), GREY),  # knob
 ]
 # Drawer under the table top, opening towards the robot (-y).
 DRAWER_ORIGIN = (0.18, -0.11, 0.0)
@@ -94,13 +94,13 @@ DRAWER = [
 BUTTON_ORIGIN = (-0.12, -0.12, TABLE_TOP_Z)
 BUTTON = [Box((0.0, 0.0, 0.015), (0.025, 0.025, 0.015), (0.9, 0.9, 0.9, 1.0))]
 BUTTON_BASE = Box((-0.12, -0.12, TABLE_TOP_Z + 0.002), (0.035, 0.035, 0.002), GREY, False)
-SWITCH_ORIGIN = (0.33, 0.10, 0.49)
+SWITCH_ORIGIN = (0.30, -0.05, 0.47)
 SWITCH = [
     Box((0.0, 0.0, 0.0), (0.015, 0.015, 0.015), (0.9, 0.9, 0.9, 1.0)),
     Box((0.0, 0.05, 0.0), (0.006, 0.035, 0.006), GREY, False),  # stem into the panel
 ]
 LED_POS = (-0.12, 0.16, 0.80)
-LIGHTBULB_POS = (0.40, 0.20, 0.64)
+LIGHTBULB_POS = (0.36, 0.05, 0.64)
 LED_RGBA = {0: (0.1, 0.25, 0.1, 1.0), 1: (0.0, 1.0, 0.0, 1.0)}
 LIGHTBULB_RGBA = {0: (0.3, 0.3, 0.2, 1.0), 1: (1.0, 1.0, 0.0, 1.0)}
 
