@@ -1,0 +1,1 @@
+"""Data: recording desk demonstrations in CALVIN's on-disk layout."""

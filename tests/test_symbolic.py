@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+
+from el3dd_core.sim import layout as L
+from el3dd_core.tasks.symbolic import (
+    TASK_CATEGORIES, TASK_NAMES, apply_task, evaluation_chains, fnv1_32, initial_states, is_valid_chain,
+    state_hash, state_to_scene_obs,
+)
+
+
+def test_task_table_has_34_tasks_in_calvins_sampling_order():
+    assert len(TASK_NAMES) == 34 and set(TASK_NAMES) == set(TASK_CATEGORIES)
+    # CALVIN samples from its rule table, where stack/unstack precede the lights.
+    assert TASK_NAMES.index("unstack_block") < TASK_NAMES.index("turn_on_lightbulb") < TASK_NAMES.index("push_into_drawer")
+
+
+def test_192_initial_states():
+    states = initial_states()
+    assert len(states) == 192
+    for s in states:
+        blocks = [s["red_block"], s["blue_block"], s["pink_block"]]
+        assert blocks.count("table") in (1, 2)
+
+
+def test_chains_match_calvin_exactly(reference_dir):
+    ref = json.loads((reference_dir / "calvin_eval_sequences.json").read_text())
+    got = evaluation_chains(1000)
+    assert len(got) == len(ref) == 1000
+    for (state, chain), r in zip(got, ref):
+        assert state == r["initial_state"]
+        assert list(chain) == r["tasks"]
+        assert is_valid_chain(state, chain)
+
+
+def test_initial_state_mapping_matches_calvin(reference_dir):
+    ref = json.loads((reference_dir / "calvin_initial_states.json").read_text())
+    by_key = {json.dumps(r["initial_state"], sort_keys=True): r for r in ref["states"]}
+    assert len(by_key) == 192
+    for state in initial_states():
+        r = by_key[json.dumps(state, sort_keys=True)]
+        assert str(state.values()) == r["hash_input"]
+        assert state_hash(state) == r["fnv1_32"]
+        robot_obs, scene_obs = state_to_scene_obs(state)
+        np.testing.assert_allclose(scene_obs, r["scene_obs"], atol=1e-12)
+        np.testing.assert_allclose(robot_obs, ref["robot_obs"], atol=1e-12)
+
+
+def test_fnv1_known_values():
+    # FNV-1 with seed 0: one byte b gives b; two bytes give b0 * prime ^ b1.
+    assert fnv1_32(b"") == 0
+    assert fnv1_32(b"a") == 0x61
+    assert fnv1_32(b"ab") == ((0x61 * 0x01000193) & 0xFFFFFFFF) ^ 0x62
+
+
+def test_desk_mapping_uses_desk_spots_and_same_seeds():
+    state = initial_states()[5]
+    _, calvin = state_to_scene_obs(state)
+    _, desk = state_to_scene_obs(state, L.DESK_SPOTS)
+    np.testing.assert_allclose(desk[[11, 17, 23]], calvin[[11, 17, 23]])  # same hashed yaws
+    assert np.max(np.abs(desk[6:9] - calvin[6:9])) < 0.01  # block spots within 1 cm of CALVIN's
+
+
+def test_apply_task_rejects_inapplicable():
+    state = initial_states()[0]
+    import pytest
+
+    with pytest.raises(ValueError):
+        apply_task(state, "place_in_drawer")
