@@ -9,7 +9,7 @@ CALVIN's task table: ``np.random.choice`` over that list is what the chains depe
 from __future__ import annotations
 
 import contextlib
-import copy
+import functools
 from dataclasses import dataclass
 from itertools import product
 from typing import Iterator
@@ -145,7 +145,7 @@ def next_states(state: dict, task: str) -> list[dict]:
     out = []
     for rule in TASK_RULES[task]:
         if _holds(state, rule.condition):
-            new = copy.deepcopy(state)
+            new = dict(state)  # states are flat dicts of str/int
             new.update(rule.effect)
             out.append(new)
     return out
@@ -191,17 +191,33 @@ def _numpy_seed(seed: int) -> Iterator[None]:
 
 
 def _chains_for_state(state: dict, count: int, index: int) -> list[tuple[str, ...]]:
+    """CALVIN's rejection sampler for one start state.
+
+    ``np.random.choice(names, 5, replace=False)`` is ``permutation(len(names))[:5]`` in numpy's
+    legacy generator, so drawing the permutation directly consumes the same random numbers
+    (verified by the conformance test) while skipping choice()'s per-call overhead; the cheap
+    category test runs before the symbolic one.
+    """
     np.random.seed(index)
-    names = list(TASK_NAMES)
+    n = len(TASK_NAMES)
+    categories = np.array([TASK_CATEGORIES[t] for t in TASK_NAMES])
     found: list[tuple[str, ...]] = []
     while len(found) < count:
-        chain = np.random.choice(names, size=5, replace=False)
+        idx = np.random.permutation(n)[:5]
+        if len(set(categories[idx].tolist())) != 5:
+            continue
+        chain = tuple(TASK_NAMES[i] for i in idx)
         if is_valid_chain(state, chain):
-            found.append(tuple(str(t) for t in chain))
+            found.append(chain)
     return found
 
 
 def evaluation_chains(num_chains: int = 1000) -> list[tuple[dict, tuple[str, ...]]]:
+    return [(dict(s), c) for s, c in _evaluation_chains(num_chains)]
+
+
+@functools.lru_cache(maxsize=4)
+def _evaluation_chains(num_chains: int) -> tuple:
     """CALVIN's (initial_state, 5-task chain) list, in CALVIN's order.
 
     CALVIN draws the chains of state i in a worker process after ``np.random.seed(i)`` and then
@@ -221,7 +237,7 @@ def evaluation_chains(num_chains: int = 1000) -> list[tuple[dict, tuple[str, ...
         boxed = np.empty(len(pairs), dtype=object)
         boxed[:] = [(s, c) for s, c in pairs]
         np.random.shuffle(boxed)
-        return [(dict(s), tuple(c)) for s, c in boxed]
+        return tuple((dict(s), tuple(c)) for s, c in boxed)
     finally:
         np.random.set_state(saved)
 

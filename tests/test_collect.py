@@ -1,0 +1,91 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from el3dd_core.data.collect import CollectConfig, CollectError, collect
+
+CALVIN_KEYS = {
+    "rgb_static": ((200, 200, 3), np.uint8), "rgb_gripper": ((84, 84, 3), np.uint8),
+    "rgb_tactile": ((160, 120, 6), np.uint8), "depth_static": ((200, 200), np.float32),
+    "depth_gripper": ((84, 84), np.float32), "depth_tactile": ((160, 120, 2), np.float32),
+    "actions": ((7,), np.float64), "rel_actions": ((7,), np.float64),
+    "robot_obs": ((15,), np.float64), "scene_obs": ((24,), np.float64),
+}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("desk")
+    cfg = CollectConfig(episodes=2, seed=7, chain_length=1)
+    summary = collect(out, cfg)
+    return out, cfg, summary
+
+
+def test_calvin_layout(dataset):
+    out, _, summary = dataset
+    ranges = np.load(out / "ep_start_end_ids.npy")
+    lens = np.load(out / "ep_lens.npy")
+    assert ranges.shape == (2, 2) and list(lens) == list(ranges[:, 1] - ranges[:, 0] + 1)
+    assert summary["frames"] == int(lens.sum())
+    for fid in (ranges[0, 0], ranges[1, 1]):
+        with np.load(out / f"episode_{fid:07d}.npz") as z:
+            assert set(z.files) == set(CALVIN_KEYS)
+            for k, (shape, dtype) in CALVIN_KEYS.items():
+                assert z[k].shape == shape and z[k].dtype == dtype, k
+            assert z["actions"][-1] in (-1, 1) and np.all(np.abs(z["rel_actions"]) <= 1)
+    info = np.load(out / "scene_info.npy", allow_pickle=True).item()
+    assert info == {"desk": [int(ranges[0, 0]), int(ranges[1, 1])]}
+    ann = np.load(out / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+    n = len(ann["language"]["ann"])
+    assert n == summary["successful_subtasks"] == len(ann["language"]["task"]) == len(ann["info"]["indx"])
+    assert ann["language"]["emb"].shape == (n, 1, 384)
+    for start, end in ann["info"]["indx"]:
+        assert any(a <= start <= end <= b for a, b in ranges)
+    import yaml
+
+    stats = yaml.safe_load((out / "statistics.yaml").read_text())
+    assert len(stats["robot_obs"][0]["mean"]) == 15 and len(stats["act_min_bound"]) == 7
+    cams = json.loads((out / "cameras.json").read_text())
+    assert cams["static"]["width"] == 200 and cams["gripper"]["fov"] == 75
+
+
+def test_evaluation_sentences_never_in_data(dataset):
+    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS
+
+    ann = np.load(dataset[0] / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+    for sentence, task in zip(ann["language"]["ann"], ann["language"]["task"]):
+        assert sentence != EVAL_INSTRUCTIONS[task] and sentence in TRAIN_INSTRUCTIONS[task]
+
+
+def test_resume_skips_finished_and_is_deterministic(dataset, tmp_path):
+    out, cfg, summary = dataset
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("episode_*.npz")}
+    again = collect(out, cfg)  # everything finished: nothing is re-recorded
+    assert again == summary
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("episode_*.npz")} == before
+    # An interrupted episode (frames but no marker) is redone and gives the same frames.
+    (out / ".episodes" / "ep_000001.json").unlink()
+    first = np.load(out / f"episode_{2000:07d}.npz")["robot_obs"]
+    assert collect(out, cfg) == summary
+    np.testing.assert_allclose(np.load(out / f"episode_{2000:07d}.npz")["robot_obs"], first)
+
+
+def test_other_dataset_in_out_dir_is_refused(dataset):
+    out, cfg, _ = dataset
+    with pytest.raises(CollectError, match="different dataset"):
+        collect(out, CollectConfig(episodes=2, seed=8, chain_length=1))
+
+
+def test_cli_bad_input_is_one_line(tmp_path):
+    (tmp_path / "x.txt").write_text("not a dataset")
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path), "--episodes", "1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 1
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "not empty" in lines[0] and str(tmp_path) in lines[0]
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "0"],
+                       capture_output=True, text=True)
+    assert r.returncode == 1 and "--episodes" in r.stderr
