@@ -125,7 +125,7 @@ class Expert:
         hx, hy, _ = L.BLOCK_HALF_EXTENTS[color]
         reach = abs(hx * np.cos(yaw)) + abs(hy * np.sin(yaw))
         side = -np.sign(dx)
-        rot = down_quat(0.0)  # fingers closing along y: the fingers' broad side faces the block
+        rot = down_quat(NEUTRAL_YAW)  # the hand's long side along x: it stays clear of the door
         start = pos + [side * (reach + 0.025), 0.0, 0.0]
         start[2] = pos[2] + 0.002
         yield from self.move(start + [0, 0, 0.08], rot, CLOSE)
