@@ -185,9 +185,7 @@ class Expert:
         elif task.startswith("lift_"):
             yield from self.pick(parts[1])
         elif task == "place_in_slider":
-            open_half = "slider_left" if env.joint_value("slide_link") < 0.14 else "slider_right"
-            spot = np.array(getattr(L.DESK_SPOTS, f"block_{open_half}"))
-            yield from self.place_at(spot + [0, 0, 0.004])
+            yield from self.place_at(self._free_shelf_spot() + [0, 0, 0.004])
         elif task == "place_in_drawer":
             d = env.joint_value("drawer_link")
             spot = np.array([L.DRAWER_ORIGIN[0], L.DRAWER_ORIGIN[1] - d - 0.06, 0.30 + 0.024])
@@ -230,6 +228,21 @@ class Expert:
         candidates = [np.array([x, y, L.TABLE_TOP_Z + 0.02]) for x in (0.05, 0.14, 0.23, 0.32, -0.02) for y in (-0.12, -0.06, -0.18)]
         occupied = [b.pos for b in snap.blocks.values()]
         return max(candidates, key=lambda p: min(np.linalg.norm(p[:2] - o[:2]) for o in occupied))
+
+    def _free_shelf_spot(self) -> np.ndarray:
+        """A spot on the open shelf half, clear of the door and as far as possible from other blocks."""
+        door = L.door_x(self.env.joint_value("slide_link"))
+        left_open = door > -0.07
+        lo, hi = (-0.36, door - 0.165 - 0.05) if left_open else (door + 0.165 + 0.05, 0.19)
+        spot = np.array(L.DESK_SPOTS.block_slider_left if left_open else L.DESK_SPOTS.block_slider_right)
+        snap = self.env.snapshot()
+        held = self.held_block()
+        others = [b.pos for c, b in snap.blocks.items() if c != held and b.pos[1] > 0.03]
+        candidates = [np.array([x, spot[1], spot[2]]) for x in np.linspace(lo, hi, 12)]
+        clear = [p for p in candidates if all(abs(p[0] - o[0]) > 0.09 for o in others)]
+        if not clear:
+            return max(candidates, key=lambda p: min(abs(p[0] - o[0]) for o in others))
+        return min(clear, key=lambda p: abs(p[0] - spot[0]))
 
     def push_into_drawer(self) -> Iterator[tuple]:
         snap = self.env.snapshot()
