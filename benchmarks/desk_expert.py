@@ -10,7 +10,6 @@ expert's own lift / stack, and only trials whose set-up succeeded are counted.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 
 from el3dd_core.sim import layout as L
 from el3dd_core.sim.desk_env import DeskEnv
+from report import emit
 from el3dd_core.sim.expert import Expert
 from el3dd_core.tasks.symbolic import TASK_NAMES, initial_states, next_states, state_to_scene_obs
 
@@ -84,11 +84,7 @@ def main() -> None:
     report = {"benchmark": "desk_expert", "trials_per_task": args.trials, "seed": args.seed, "tasks": results,
               "overall_rate": sum(r["success"] for r in results.values()) / max(1, sum(r["trials"] for r in results.values())),
               "below_95": below, "seconds": round(time.time() - t0, 1)}
-    text = json.dumps(report, indent=2)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
-    print(text)
+    emit(report, args.out)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ Medians over several repeats (this machine is noisy). Targets: >= 500 physics st
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import tempfile
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from el3dd_core.sim.desk_env import DeskEnv
+from report import emit
 
 
 def _median_rate(fn, n: int, repeats: int) -> tuple[float, list[float]]:
@@ -72,11 +72,7 @@ def main() -> None:
         "collect": {"episodes": summary["episodes"], "frames": summary["frames"], "seconds": round(secs, 1),
                     "frames_per_s_both_cameras": round(summary["frames"] / secs, 1), "workers": 1},
     }
-    text = json.dumps(report, indent=2)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
-    print(text)
+    emit(report, args.out)
 
 
 if __name__ == "__main__":

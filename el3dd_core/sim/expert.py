@@ -73,7 +73,8 @@ class Expert:
     # --------------------------------------------------------------- state
     def block(self, color: str) -> tuple[np.ndarray, float]:
         s = self.env.snapshot().blocks[color]
-        return s.pos.copy(), float(Rotation.from_quat(s.quat_xyzw).as_euler("xyz")[2])
+        m = Rotation.from_quat(s.quat_xyzw).as_matrix()
+        return s.pos.copy(), float(np.arctan2(m[1, 0], m[0, 0]))  # yaw of the block's x axis
 
     def knob(self, link: str) -> np.ndarray:
         import pybullet as pb
@@ -233,13 +234,14 @@ class Expert:
         """A spot on the open shelf half, clear of the door and as far as possible from other blocks."""
         door = L.door_x(self.env.joint_value("slide_link"))
         left_open = door > -0.07
-        lo, hi = (-0.36, door - 0.165 - 0.05) if left_open else (door + 0.165 + 0.05, 0.19)
+        # The hand is 0.2 m long along the finger axis (x here): keep it 1 cm inside the cabinet walls.
+        lo, hi = (-0.32, door - 0.165 - 0.05) if left_open else (door + 0.165 + 0.05, 0.14)
         spot = np.array(L.DESK_SPOTS.block_slider_left if left_open else L.DESK_SPOTS.block_slider_right)
         snap = self.env.snapshot()
         held = self.held_block()
         others = [b.pos for c, b in snap.blocks.items() if c != held and b.pos[1] > 0.03]
         candidates = [np.array([x, spot[1], spot[2]]) for x in np.linspace(lo, hi, 12)]
-        clear = [p for p in candidates if all(abs(p[0] - o[0]) > 0.09 for o in others)]
+        clear = [p for p in candidates if all(abs(p[0] - o[0]) > 0.065 for o in others)]
         if not clear:
             return max(candidates, key=lambda p: min(abs(p[0] - o[0]) for o in others))
         return min(clear, key=lambda p: abs(p[0] - spot[0]))
