@@ -1,6 +1,6 @@
 """The desk environment, with calvin_env's interface: reset(robot_obs, scene_obs), step(action).
 
-Control runs at 30 Hz with 8 physics substeps of 1/240 s. Actions are CALVIN's: a 7-array is
+Control runs at 30 Hz with ``substeps`` physics steps each (default 4 of 1/120 s). Actions are CALVIN's: a 7-array is
 relative (xyz and Euler deltas scaled by 0.02 m and 0.05 rad, then gripper +-1); a tuple
 ``((x, y, z), (ex, ey, ez), (g,))`` is an absolute TCP pose. Images are rendered only for the
 cameras a call asks for, so physics-only steps cost about a millisecond.
@@ -19,7 +19,9 @@ from el3dd_core.sim.scene import ARM_JOINTS, FINGER_JOINTS, TCP_LINK, build_desk
 from el3dd_core.sim.snapshot import Snapshot, take_snapshot
 
 CONTROL_HZ = 30
-SUBSTEPS = 8
+# Physics substeps per control step. calvin_env runs 8 x 1/240 s; the desk's boxes and friction
+# grasps are as reliable at 4 x 1/120 s (the expert benchmark shows it) and step twice as fast.
+SUBSTEPS = 4
 REL_POS_SCALE = 0.02
 REL_ORN_SCALE = 0.05
 GRIPPER_OPEN_WIDTH = 0.08
@@ -35,9 +37,12 @@ class ActionError(ValueError):
 class DeskEnv:
     """CALVIN-compatible pybullet desk. ``render`` picks the cameras each observation renders."""
 
-    def __init__(self, render: Iterable[str] = ("static", "gripper"), gui: bool = False):
+    def __init__(self, render: Iterable[str] = ("static", "gripper"), gui: bool = False, substeps: int = SUBSTEPS):
+        if not 1 <= int(substeps) <= 32:
+            raise ValueError(f"substeps must be in 1..32, got {substeps}")
+        self.substeps = int(substeps)
         self.client = pb.connect(pb.GUI if gui else pb.DIRECT)
-        self.bodies = build_desk(self.client)
+        self.bodies = build_desk(self.client, time_step=1.0 / (CONTROL_HZ * self.substeps))
         self.render_cameras = self._check_cameras(render)
         self._lower = np.array([pb.getJointInfo(self.bodies.robot, j, physicsClientId=self.client)[8] for j in ARM_JOINTS])
         self._upper = np.array([pb.getJointInfo(self.bodies.robot, j, physicsClientId=self.client)[9] for j in ARM_JOINTS])
@@ -105,7 +110,7 @@ class DeskEnv:
         self.target_euler = np.array(pb.getEulerFromQuaternion(tcp[5]))
         self._command_arm(self.target_pos, self.target_euler)
         self._command_gripper(self.gripper_action)
-        # Two physics ticks (8 ms) fill the contact manifolds the oracle's start snapshot needs:
+        # Two physics ticks fill the contact manifolds the oracle's start snapshot needs:
         # after a teleport the broadphase only pairs the bodies on the tick after.
         for _ in range(2):
             pb.stepSimulation(physicsClientId=c)
@@ -255,7 +260,7 @@ class DeskEnv:
         self.target_pos, self.target_euler, self.gripper_action = pos, euler, g
         self._command_arm(pos, euler)
         self._command_gripper(g)
-        for _ in range(SUBSTEPS):
+        for _ in range(self.substeps):
             pb.stepSimulation(physicsClientId=self.client)
         self._update_switches()
         obs = self.get_obs(render)

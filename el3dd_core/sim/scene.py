@@ -117,10 +117,10 @@ class DeskBodies:
     links: dict[str, int]  # table link name -> link index (base_link = -1)
 
 
-def build_desk(client: int) -> DeskBodies:
+def build_desk(client: int, time_step: float = 1.0 / 120.0) -> DeskBodies:
     pb.resetSimulation(physicsClientId=client)
     pb.setGravity(0, 0, -9.81, physicsClientId=client)
-    pb.setPhysicsEngineParameter(fixedTimeStep=1.0 / 240.0, numSubSteps=1, physicsClientId=client)
+    pb.setPhysicsEngineParameter(fixedTimeStep=time_step, numSubSteps=1, physicsClientId=client)
     with tempfile.TemporaryDirectory(prefix="el3dd_desk_") as tmp:
         path = os.path.join(tmp, "table.urdf")
         with open(path, "w") as f:

@@ -1,0 +1,191 @@
+"""``el3dd preprocess``: a CALVIN split -> one h5 file per annotated segment + meta.json.
+
+One code path for real CALVIN data and ``collect`` output. Camera parameters come from CALVIN's
+fixed static camera and the rigid gripper camera (DESIGN §5), so no simulator is needed.
+The schema is documented in ``docs/data-format.md``; ``SCHEMA_VERSION`` changes with it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+
+from el3dd_core.data.calvin_split import DataError, Segment, check_task, read_frame, read_segments, resolve_split, scene_of
+from el3dd_core.geometry.trajectory import keyposes, relative_targets, resample
+from el3dd_core.io import atomic_path, write_json
+from el3dd_core.sim import cameras as C
+
+SCHEMA_VERSION = 1
+IMAGE_KEYS = ("rgb_static", "rgb_gripper", "depth_static", "depth_gripper")
+VECTOR_KEYS = ("robot_obs", "scene_obs", "actions", "rel_actions")
+
+
+@dataclass
+class PreprocessConfig:
+    split: str = "training"
+    num_poses: int = 20  # resampled poses per keypose-to-keypose trajectory, the first then dropped
+    skip_bad: bool = False
+    compression: str = "lzf"
+
+    def __post_init__(self):
+        if self.split not in ("training", "validation"):
+            raise DataError(f"--split must be training or validation, got {self.split!r}")
+        if not 3 <= self.num_poses <= 200:
+            raise DataError(f"--num-poses must be in 3..200, got {self.num_poses}")
+        if self.compression not in ("lzf", "gzip", "none"):
+            raise DataError(f"--compression must be lzf, gzip or none, got {self.compression!r}")
+
+
+@dataclass
+class SegmentStats:
+    frames: int = 0
+    rel_min: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
+    rel_max: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
+
+
+def episode_path(dst: Path, seg: Segment) -> Path:
+    return dst / "episodes" / f"ann_{seg.index:06d}.h5"
+
+
+def _relative_bounds(robot_obs: np.ndarray, keys: np.ndarray, num_poses: int) -> tuple[np.ndarray, np.ndarray]:
+    pos, eul, opn = robot_obs[:, :3], robot_obs[:, 3:6], robot_obs[:, 14] > 0
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    starts = np.concatenate([[0], keys[:-1]])
+    for s, e in zip(starts, keys):
+        if e <= s:
+            continue
+        xyz, _, _ = resample(pos, eul, opn, int(s), int(e), num_poses)
+        rel, _ = relative_targets(xyz, eul[int(e)][None].repeat(len(xyz), 0), pos[int(s)], eul[int(s)])
+        lo, hi = np.minimum(lo, rel.min(0)), np.maximum(hi, rel.max(0))
+    return lo, hi
+
+
+def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfig) -> dict:
+    """Read, validate and write one segment atomically; returns its summary for meta.json."""
+    check_task(seg, split_dir)
+    frames = [read_frame(split_dir, f) for f in range(seg.start, seg.end + 1)]
+    stack = {k: np.stack([f[k] for f in frames]) for k in IMAGE_KEYS + VECTOR_KEYS}
+    robot = stack["robot_obs"]
+    keys = keyposes(robot[:, :3], robot[:, 14] > 0)
+    t = len(frames)
+    static_K = np.broadcast_to(C.STATIC.intrinsics, (t, 3, 3))
+    gripper_K = np.broadcast_to(C.GRIPPER.intrinsics, (t, 3, 3))
+    static_T = np.broadcast_to(C.STATIC_T_WORLD_CAM, (t, 4, 4))
+    gripper_T = np.stack([C.gripper_pose(r) for r in robot])
+    comp = None if cfg.compression == "none" else cfg.compression
+    out = episode_path(dst, seg)
+    with atomic_path(out, ".h5") as tmp:
+        with h5py.File(tmp, "w") as h:
+            h.attrs.update({
+                "schema_version": SCHEMA_VERSION, "task": seg.task, "instruction": seg.instruction,
+                "scene": scene_of(split_dir, seg.start), "annotation_index": seg.index, "source": str(split_dir),
+                "start_frame": seg.start, "end_frame": seg.end,
+            })
+            for k in IMAGE_KEYS:
+                h.create_dataset(k, data=stack[k], chunks=(1,) + stack[k].shape[1:], compression=comp)
+            for k in VECTOR_KEYS:
+                h.create_dataset(k, data=stack[k].astype(np.float64))
+            h.create_dataset("intrinsics_static", data=static_K)
+            h.create_dataset("intrinsics_gripper", data=gripper_K)
+            h.create_dataset("T_world_cam_static", data=static_T)
+            h.create_dataset("T_world_cam_gripper", data=gripper_T)
+            h.create_dataset("frame_ids", data=np.arange(seg.start, seg.end + 1, dtype=np.int64))
+            h.create_dataset("keyposes", data=keys)
+    lo, hi = _relative_bounds(robot, keys, cfg.num_poses)
+    return {"index": seg.index, "file": str(out.relative_to(dst)), "frames": t, "task": seg.task,
+            "instruction": seg.instruction, "keyposes": len(keys), "rel_min": lo.tolist(), "rel_max": hi.tolist(),
+            "actions_sum": stack["actions"].sum(0).tolist(), "actions_sq": (stack["actions"] ** 2).sum(0).tolist(),
+            "actions_min": stack["actions"].min(0).tolist(), "actions_max": stack["actions"].max(0).tolist()}
+
+
+def _summary_path(dst: Path, seg: Segment) -> Path:
+    return dst / ".segments" / f"ann_{seg.index:06d}.json"
+
+
+def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessConfig, workers: int = 1,
+               on_segment: Callable[[dict], None] | None = None) -> dict:
+    """Convert a split; finished segments (h5 + summary present) are not redone. Returns meta."""
+    split_dir = resolve_split(Path(src), cfg.split)
+    dst = Path(dst)
+    meta_path = dst / "meta.json"
+    if meta_path.exists():
+        have = json.loads(meta_path.read_text())
+        if have.get("source") != str(split_dir.resolve()):
+            raise DataError(f"{dst}: holds data preprocessed from {have.get('source')}; choose another --out")
+    segments = read_segments(split_dir)
+    if not segments:
+        raise DataError(f"{split_dir}: has no language annotations")
+    summaries, bad = {}, []
+    todo = []
+    for seg in segments:
+        sp = _summary_path(dst, seg)
+        if sp.exists() and episode_path(dst, seg).exists():
+            summaries[seg.index] = json.loads(sp.read_text())
+            if on_segment:
+                on_segment(summaries[seg.index])
+        else:
+            todo.append(seg)
+
+    def done(seg: Segment, result: dict | str) -> None:
+        if isinstance(result, str):
+            if not cfg.skip_bad:
+                raise DataError(result)
+            bad.append({"index": seg.index, "problem": result})
+            result = {"index": seg.index, "bad": result}
+        else:
+            write_json(_summary_path(dst, seg), result)
+            summaries[seg.index] = result
+        if on_segment:
+            on_segment(result)
+
+    if workers <= 1:
+        for seg in todo:
+            done(seg, _convert(split_dir, dst, seg, cfg))
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers) as pool:
+            futures = [(seg, pool.submit(_convert, split_dir, dst, seg, cfg)) for seg in todo]
+            for seg, fut in futures:
+                done(seg, fut.result())
+    meta = _meta(split_dir, dst, cfg, [summaries[i] for i in sorted(summaries)], bad)
+    write_json(meta_path, meta)
+    return meta
+
+
+def _convert(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfig) -> dict | str:
+    try:
+        return write_segment(split_dir, dst, seg, cfg)
+    except DataError as e:
+        return str(e)
+
+
+def _meta(split_dir: Path, dst: Path, cfg: PreprocessConfig, summaries: list[dict], bad: list[dict]) -> dict:
+    frames = sum(s["frames"] for s in summaries)
+    lo = np.min([s["rel_min"] for s in summaries], axis=0) if summaries else np.zeros(3)
+    hi = np.max([s["rel_max"] for s in summaries], axis=0) if summaries else np.zeros(3)
+    a_sum = np.sum([s["actions_sum"] for s in summaries], axis=0) if summaries else np.zeros(7)
+    a_sq = np.sum([s["actions_sq"] for s in summaries], axis=0) if summaries else np.zeros(7)
+    mean = a_sum / max(frames, 1)
+    instructions: dict[str, dict] = {}
+    for s in summaries:
+        entry = instructions.setdefault(s["instruction"], {"task": s["task"], "segments": []})
+        entry["segments"].append(s["index"])
+    write_json(dst / "instructions.json", instructions)
+    return {
+        "schema_version": SCHEMA_VERSION, "source": str(split_dir.resolve()), "split": cfg.split,
+        "num_poses": cfg.num_poses, "segments": len(summaries), "frames": frames,
+        "files": [s["file"] for s in summaries], "bad_segments": bad,
+        # Relative-to-gripper trajectory bounds padded by 1 cm, as 3DDA pads its CALVIN bounds.
+        "position_bounds": {"min": (lo - 0.01).tolist(), "max": (hi + 0.01).tolist()},
+        "action_stats": {"mean": mean.tolist(), "std": np.sqrt(np.maximum(a_sq / max(frames, 1) - mean**2, 0)).tolist(),
+                         "min": np.min([s["actions_min"] for s in summaries], axis=0).tolist() if summaries else [],
+                         "max": np.max([s["actions_max"] for s in summaries], axis=0).tolist() if summaries else []},
+        "tasks": sorted({s["task"] for s in summaries}),
+    }

@@ -1,0 +1,1 @@
+"""Geometry shared by data, model and evaluation: rotations (one convention), keyposes, trajectories."""

@@ -1,0 +1,81 @@
+"""Rotation conventions: the only place el3dd converts between rotation formats.
+
+- Quaternions are **xyzw** everywhere (pybullet's and scipy's order); there is no wxyz in el3dd.
+- Euler angles are CALVIN's/pybullet's: extrinsic x-y-z, i.e. ``R = Rz(c) @ Ry(b) @ Rx(a)``,
+  which is scipy's lowercase ``"xyz"``.
+- 6D rotation = the first two **columns** of the rotation matrix, concatenated ``[R[:, 0], R[:, 1]]``
+  (Zhou et al. 2019); back to a matrix by Gram-Schmidt. Works on numpy arrays and torch tensors
+  with any leading batch shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def euler_to_matrix(euler: np.ndarray) -> np.ndarray:
+    e = np.asarray(euler, dtype=np.float64)
+    return Rotation.from_euler("xyz", e.reshape(-1, 3)).as_matrix().reshape(e.shape[:-1] + (3, 3))
+
+
+def matrix_to_euler(matrix: np.ndarray) -> np.ndarray:
+    m = np.asarray(matrix, dtype=np.float64)
+    return Rotation.from_matrix(m.reshape(-1, 3, 3)).as_euler("xyz").reshape(m.shape[:-2] + (3,))
+
+
+def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(matrix: np.ndarray) -> np.ndarray:
+    m = np.asarray(matrix, dtype=np.float64)
+    return Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat().reshape(m.shape[:-2] + (4,))
+
+
+def matrix_to_6d(matrix):
+    """(..., 3, 3) -> (..., 6): first column, then second column."""
+    if isinstance(matrix, np.ndarray):
+        return np.concatenate([matrix[..., :, 0], matrix[..., :, 1]], axis=-1)
+    import torch
+
+    return torch.cat([matrix[..., :, 0], matrix[..., :, 1]], dim=-1)
+
+
+def sixd_to_matrix(sixd):
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt; the input need not be orthonormal."""
+    if isinstance(sixd, np.ndarray):
+        a, b = sixd[..., 0:3], sixd[..., 3:6]
+        x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        b = b - np.sum(x * b, axis=-1, keepdims=True) * x
+        y = b / np.linalg.norm(b, axis=-1, keepdims=True)
+        z = np.cross(x, y)
+        return np.stack([x, y, z], axis=-1)
+    import torch
+
+    a, b = sixd[..., 0:3], sixd[..., 3:6]
+    x = torch.nn.functional.normalize(a, dim=-1)
+    y = torch.nn.functional.normalize(b - (x * b).sum(-1, keepdim=True) * x, dim=-1)
+    z = torch.cross(x, y, dim=-1)
+    return torch.stack([x, y, z], dim=-1)
+
+
+def euler_to_6d(euler: np.ndarray) -> np.ndarray:
+    return matrix_to_6d(euler_to_matrix(euler))
+
+
+def sixd_to_euler(sixd: np.ndarray) -> np.ndarray:
+    return matrix_to_euler(sixd_to_matrix(np.asarray(sixd, dtype=np.float64)))
+
+
+def wrap_angle(a):
+    """Angles to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def rotation_angle_deg(m1: np.ndarray, m2: np.ndarray) -> np.ndarray:
+    """Geodesic angle between rotation matrices, degrees."""
+    rel = np.swapaxes(m1, -1, -2) @ m2
+    cos = np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))

@@ -1,0 +1,68 @@
+"""3DDA's training targets: keyposes and the resampled trajectory from one keypose to the next.
+
+Keyposes (3DDA's heuristic for CALVIN): local maxima of the end-effector acceleration that lie in
+the top 20 %, at least 5 frames apart; every gripper open/close change and the frame before it;
+and the last frame. The trajectory from a frame to the next keypose is resampled (cubic spline
+for xyz, slerp for rotation, step for the gripper) to ``num_poses`` points, the first of which
+(the current pose) is dropped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation, Slerp
+
+from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_6d, wrap_angle
+
+
+def keyposes(tcp_pos: np.ndarray, gripper_open: np.ndarray, top_fraction: float = 0.2, min_gap: int = 5) -> np.ndarray:
+    """Sorted keypose frame indices of one segment (T frames). Never includes frame 0 unless T == 1."""
+    pos = np.asarray(tcp_pos, dtype=np.float64)
+    n = len(pos)
+    if n < 2:
+        return np.array([n - 1], dtype=np.int64)
+    out: set[int] = {n - 1}
+    if n >= 3:
+        acc = np.zeros(n)
+        acc[1:-1] = np.linalg.norm(pos[2:] - 2 * pos[1:-1] + pos[:-2], axis=-1)
+        threshold = np.quantile(acc[1:-1], 1.0 - top_fraction)
+        peaks = [t for t in range(1, n - 1) if acc[t] > acc[t - 1] and acc[t] >= acc[t + 1] and acc[t] >= threshold]
+        chosen: list[int] = []
+        for t in sorted(peaks, key=lambda t: -acc[t]):
+            if all(abs(t - c) >= min_gap for c in chosen):
+                chosen.append(t)
+        out.update(chosen)
+    g = np.asarray(gripper_open).astype(bool)
+    for t in np.nonzero(g[1:] != g[:-1])[0] + 1:
+        out.add(int(t))
+        if t - 1 > 0:
+            out.add(int(t - 1))
+    out.discard(0)
+    return np.array(sorted(out), dtype=np.int64)
+
+
+def resample(tcp_pos: np.ndarray, tcp_euler: np.ndarray, gripper_open: np.ndarray, start: int, end: int,
+             num_poses: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses from frame ``start`` to ``end`` (inclusive) resampled to ``num_poses``, first dropped.
+
+    Returns absolute (xyz (P, 3), rotation matrices (P, 3, 3), open (P,)) with P = num_poses - 1.
+    """
+    if not 0 <= start < end < len(tcp_pos):
+        raise ValueError(f"bad trajectory range {start}..{end} for {len(tcp_pos)} frames")
+    t = np.arange(start, end + 1, dtype=np.float64)
+    query = np.linspace(start, end, num_poses)[1:]
+    pos = np.asarray(tcp_pos[start : end + 1], dtype=np.float64)
+    xyz = CubicSpline(t, pos, axis=0)(query) if len(t) >= 3 else pos[0] + (pos[-1] - pos[0]) * ((query - start) / (end - start))[:, None]
+    rots = Rotation.from_euler("xyz", np.asarray(tcp_euler[start : end + 1], dtype=np.float64))
+    mats = Slerp(t, rots)(query).as_matrix()
+    g = np.asarray(gripper_open[start : end + 1]).astype(np.float32)
+    opens = g[np.clip(np.ceil(query - start - 1e-9).astype(int), 0, len(g) - 1)]
+    return xyz, mats, opens
+
+
+def relative_targets(xyz: np.ndarray, tcp_euler_traj: np.ndarray, current_pos: np.ndarray, current_euler: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """3DDA's relative targets: xyz minus the current gripper; rotation = wrapped Euler difference -> 6D."""
+    rel_xyz = xyz - np.asarray(current_pos)[None]
+    rel_euler = wrap_angle(np.asarray(tcp_euler_traj) - np.asarray(current_euler)[None])
+    return rel_xyz, matrix_to_6d(euler_to_matrix(rel_euler))
