@@ -72,6 +72,68 @@ def collect(
     )
 
 
+@app.command()
+def preprocess(
+    src: Path = typer.Argument(..., help="A CALVIN split folder (task_*/ or its training|validation/) or a collect output."),
+    out: Path = typer.Option(..., "--out", help="Output folder for h5 episodes and meta.json."),
+    split: str = typer.Option("training", "--split", help="training or validation (when SRC holds both)."),
+    workers: int = typer.Option(1, "--workers", help="Parallel processes."),
+    num_poses: int = typer.Option(20, "--num-poses", help="Resampled poses per keypose interval (first dropped)."),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip bad segments and report them instead of stopping."),
+    text_encoders: str = typer.Option("sbert", "--text-encoders", help="Comma list of sbert, clip; or none."),
+    sbert_model: str = typer.Option("sentence-transformers/all-mpnet-base-v2", "--sbert-model",
+                                    help="Hub name, local path, or 'minilm' (the packaged offline all-MiniLM-L6-v2)."),
+    clip_model: str = typer.Option("ViT-B-32", "--clip-model", help="open_clip model name for the CLIP text tokens."),
+    clip_weights: str = typer.Option("openai", "--clip-weights", help="open_clip pretrained tag, a local file, or 'random'."),
+) -> None:
+    """Convert CALVIN-format data into h5 episodes with targets, camera parameters and instruction embeddings."""
+    from el3dd_core.data.calvin_split import DataError, read_segments, resolve_split
+    from el3dd_core.data.preprocess import PreprocessConfig, preprocess as run_preprocess
+    from el3dd_core.encoders.text import ClipTextEncoder, EncoderError, load_sbert
+
+    if workers < 1:
+        fail(f"--workers must be >= 1, got {workers}")
+    names = [] if text_encoders == "none" else [n.strip() for n in text_encoders.split(",") if n.strip()]
+    unknown = [n for n in names if n not in ("sbert", "clip")]
+    if unknown:
+        fail(f"--text-encoders: unknown encoder(s) {', '.join(unknown)} (choose from sbert, clip, none)")
+    try:
+        cfg = PreprocessConfig(split=split, num_poses=num_poses, skip_bad=skip_bad)
+        total = len(read_segments(resolve_split(src, split)))
+        encoders = []
+        for n in names:  # load first: a missing model must not cost a whole conversion
+            if n == "sbert":
+                encoders.append(load_sbert(sbert_model))
+            else:
+                encoders.append(ClipTextEncoder(clip_model, None if clip_weights == "random" else clip_weights))
+    except (DataError, EncoderError) as e:
+        fail(str(e))
+    columns = [TextColumn("[bold]preprocess[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console) as progress:
+        bar = progress.add_task("preprocess", total=total, info="")
+        counts = {"frames": 0, "bad": 0}
+
+        def on_segment(s: dict) -> None:
+            counts["frames"] += s.get("frames", 0)
+            counts["bad"] += "bad" in s
+            progress.update(bar, advance=1, info=f"{counts['frames']} frames, {counts['bad']} bad")
+
+        try:
+            meta = run_preprocess(src, out, cfg, workers=workers, on_segment=on_segment, text_encoders=tuple(encoders))
+        except DataError as e:
+            progress.stop()
+            fail(str(e))
+        except KeyboardInterrupt:
+            progress.stop()
+            console.print(f"interrupted: finished segments are kept; run the same command again to resume ({out})")
+            raise typer.Exit(code=130)
+    for b in meta["bad_segments"]:
+        console.print(f"skipped: {b['problem']}", highlight=False, soft_wrap=True)
+    console.print(f"preprocessed {meta['segments']} segments, {meta['frames']} frames -> {out}"
+                  + (f" ({len(meta['bad_segments'])} bad skipped)" if meta["bad_segments"] else ""))
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app()
 

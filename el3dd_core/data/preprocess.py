@@ -16,8 +16,9 @@ from typing import Callable
 import h5py
 import numpy as np
 
+from el3dd_core.data.embeddings import embedding_file, write_embeddings
 from el3dd_core.data.calvin_split import DataError, Segment, check_task, read_frame, read_segments, resolve_split, scene_of
-from el3dd_core.geometry.trajectory import keyposes, relative_targets, resample
+from el3dd_core.geometry.trajectory import keyposes, resample
 from el3dd_core.io import atomic_path, write_json
 from el3dd_core.sim import cameras as C
 
@@ -54,15 +55,15 @@ def episode_path(dst: Path, seg: Segment) -> Path:
 
 
 def _relative_bounds(robot_obs: np.ndarray, keys: np.ndarray, num_poses: int) -> tuple[np.ndarray, np.ndarray]:
+    """Min/max of the trajectory xyz relative to the gripper at each sample's start frame."""
     pos, eul, opn = robot_obs[:, :3], robot_obs[:, 3:6], robot_obs[:, 14] > 0
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     starts = np.concatenate([[0], keys[:-1]])
     for s, e in zip(starts, keys):
-        if e <= s:
-            continue
-        xyz, _, _ = resample(pos, eul, opn, int(s), int(e), num_poses)
-        rel, _ = relative_targets(xyz, eul[int(e)][None].repeat(len(xyz), 0), pos[int(s)], eul[int(s)])
-        lo, hi = np.minimum(lo, rel.min(0)), np.maximum(hi, rel.max(0))
+        if e > s:
+            xyz, _, _ = resample(pos, eul, opn, int(s), int(e), num_poses)
+            rel = xyz - pos[int(s)]
+            lo, hi = np.minimum(lo, rel.min(0)), np.maximum(hi, rel.max(0))
     return lo, hi
 
 
@@ -109,8 +110,12 @@ def _summary_path(dst: Path, seg: Segment) -> Path:
 
 
 def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessConfig, workers: int = 1,
-               on_segment: Callable[[dict], None] | None = None) -> dict:
-    """Convert a split; finished segments (h5 + summary present) are not redone. Returns meta."""
+               on_segment: Callable[[dict], None] | None = None, text_encoders: tuple = ()) -> dict:
+    """Convert a split; finished segments (h5 + summary present) are not redone. Returns meta.
+
+    ``text_encoders`` (loaded encoder objects) embed every unique instruction once, stored in
+    ``dst/embeddings/``.
+    """
     split_dir = resolve_split(Path(src), cfg.split)
     dst = Path(dst)
     meta_path = dst / "meta.json"
@@ -155,6 +160,10 @@ def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessCo
             for seg, fut in futures:
                 done(seg, fut.result())
     meta = _meta(split_dir, dst, cfg, [summaries[i] for i in sorted(summaries)], bad)
+    texts = sorted({summaries[i]["instruction"] for i in summaries})
+    meta["embeddings"] = [embedding_file(dst, enc.encoder_id).stem for enc in text_encoders]
+    for enc in text_encoders:
+        write_embeddings(dst, enc, texts)
     write_json(meta_path, meta)
     return meta
 

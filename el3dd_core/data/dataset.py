@@ -1,0 +1,160 @@
+"""Training samples from preprocessed h5 episodes, read lazily.
+
+One sample per (segment, keypose interval): the observation at frame ``s`` (the segment start or
+a keypose) and the trajectory from ``s`` to the next keypose, resampled to ``num_poses - 1`` poses
+relative to the current gripper (3DDA's targets). Memory stays bounded: only the index
+(file, frame pairs) is held; frames are read on demand, each worker opening its own h5 handles.
+Depth is lifted to world points here, on tensors, in one vectorised op per camera.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from el3dd_core.data.calvin_split import DataError
+from el3dd_core.data.embeddings import read_embeddings
+from el3dd_core.geometry.rotations import euler_to_6d
+from el3dd_core.geometry.trajectory import relative_targets, resample
+
+
+@dataclass
+class DatasetConfig:
+    """How samples are cut from the episodes.
+
+    image_size: every camera is resized to ``resize`` px, then cropped to rows/cols ``crop``.
+    augment: ``"none"`` or ``"rescale"`` (3DDA's joint random rescale of RGB and points).
+    embeddings: names of files in ``DST/embeddings/`` (without .h5) to attach per sample.
+    """
+
+    cameras: tuple[str, ...] = ("static", "gripper")
+    resize: int = 200
+    crop: tuple[int, int] = (20, 180)
+    num_poses: int = 20
+    augment: str = "none"
+    rescale_range: tuple[float, float] = (0.75, 1.25)
+    embeddings: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if not self.cameras or any(c not in ("static", "gripper") for c in self.cameras):
+            raise ValueError(f"cameras must be a non-empty subset of static, gripper; got {self.cameras}")
+        lo, hi = self.crop
+        if not 0 <= lo < hi <= self.resize:
+            raise ValueError(f"crop {self.crop} does not fit in resize {self.resize}")
+        if self.augment not in ("none", "rescale"):
+            raise ValueError(f"augment must be 'none' or 'rescale', got {self.augment!r}")
+        if not 0 < self.rescale_range[0] <= self.rescale_range[1]:
+            raise ValueError(f"bad rescale_range {self.rescale_range}")
+        if self.num_poses < 3:
+            raise ValueError("num_poses must be >= 3")
+
+
+def lift_depth(depth: torch.Tensor, K: torch.Tensor, T_world_cam: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) metric depth -> (B, 3, H, W) world points; pybullet/CALVIN camera conventions."""
+    b, h, w = depth.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=depth.dtype), torch.arange(w, dtype=depth.dtype), indexing="ij")
+    fx, fy, cx, cy = K[:, 0, 0, None, None], K[:, 1, 1, None, None], K[:, 0, 2, None, None], K[:, 1, 2, None, None]
+    x = (u - cx) * depth / fx
+    y = -(v - cy) * depth / fy
+    cam = torch.stack([x, y, -depth, torch.ones_like(depth)], dim=1).reshape(b, 4, -1)
+    return (T_world_cam.to(depth.dtype) @ cam)[:, :3].reshape(b, 3, h, w)
+
+
+class EpisodeDataset(torch.utils.data.Dataset):
+    def __init__(self, root: str | os.PathLike, cfg: DatasetConfig | None = None, files: list[str] | None = None, seed: int = 0):
+        self.root = Path(root)
+        self.cfg = cfg or DatasetConfig()
+        meta_path = self.root / "meta.json"
+        if not meta_path.exists():
+            raise DataError(f"{self.root}: not a preprocessed el3dd dataset (no meta.json); run el3dd preprocess first")
+        self.meta = json.loads(meta_path.read_text())
+        self.files = list(files if files is not None else self.meta["files"])
+        self.index: list[tuple[int, int, int]] = []
+        for fi, name in enumerate(self.files):
+            with h5py.File(self.root / name, "r") as h:
+                keys = h["keyposes"][:]
+            starts = np.concatenate([[0], keys[:-1]])
+            self.index += [(fi, int(s), int(e)) for s, e in zip(starts, keys) if e > s]
+        self.embeddings = {}
+        for name in self.cfg.embeddings:
+            path = self.root / "embeddings" / f"{name}.h5"
+            if not path.exists():
+                raise DataError(f"{path}: no such embedding file (preprocess with the matching --text-encoders)")
+            self.embeddings[name] = read_embeddings(path)
+        self.seed = seed
+        self._handles: dict[int, h5py.File] = {}
+        self._pid = None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _file(self, fi: int) -> h5py.File:
+        if self._pid != os.getpid():  # a DataLoader worker: never share h5 handles across processes
+            self._handles, self._pid = {}, os.getpid()
+        if fi not in self._handles:
+            self._handles[fi] = h5py.File(self.root / self.files[fi], "r")
+        return self._handles[fi]
+
+    def _camera(self, h: h5py.File, cam: str, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        rgb = torch.from_numpy(h[f"rgb_{cam}"][t]).permute(2, 0, 1).float().div_(255.0)[None]
+        depth = torch.from_numpy(h[f"depth_{cam}"][t].astype(np.float32))[None]
+        K = torch.from_numpy(h[f"intrinsics_{cam}"][t])[None]
+        T = torch.from_numpy(h[f"T_world_cam_{cam}"][t])[None]
+        pts = lift_depth(depth.double(), K.double(), T).float()
+        size = self.cfg.resize
+        if rgb.shape[-1] != size:
+            rgb = F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False)
+            pts = F.interpolate(pts, size=(size, size), mode="nearest")
+        lo, hi = self.cfg.crop
+        return rgb[0, :, lo:hi, lo:hi], pts[0, :, lo:hi, lo:hi]
+
+    def _rescale(self, rgb: torch.Tensor, pts: torch.Tensor, rng: np.random.Generator):
+        """3DDA's augmentation: the same random rescale of RGB and points, cropped/padded back."""
+        n, _, h, w = rgb.shape
+        s = rng.uniform(*self.cfg.rescale_range)
+        nh, nw = max(8, int(round(h * s))), max(8, int(round(w * s)))
+        rgb = F.interpolate(rgb, size=(nh, nw), mode="bilinear", align_corners=False)
+        pts = F.interpolate(pts, size=(nh, nw), mode="nearest")
+        if s >= 1:
+            y, x = int(rng.integers(nh - h + 1)), int(rng.integers(nw - w + 1))
+            return rgb[..., y : y + h, x : x + w], pts[..., y : y + h, x : x + w]
+        pad = (0, w - nw, 0, h - nh)
+        return F.pad(rgb, pad), F.pad(pts, pad)
+
+    def __getitem__(self, i: int) -> dict:
+        fi, s, e = self.index[i]
+        h = self._file(fi)
+        robot = h["robot_obs"][:]
+        pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
+        rgbs, ptss = zip(*(self._camera(h, c, s) for c in self.cfg.cameras))
+        rgb, pts = torch.stack(rgbs), torch.stack(ptss)
+        if self.cfg.augment == "rescale":
+            rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, torch.initial_seed() % (2**31)]))
+        xyz, mats, opens = resample(pos, eul, opn, s, e, self.cfg.num_poses)
+        from el3dd_core.geometry.rotations import matrix_to_euler
+
+        rel_xyz, rel_rot = relative_targets(xyz, matrix_to_euler(mats), pos[s], eul[s])
+        sample = {
+            "rgb": rgb, "pcd": pts,
+            "curr_gripper": torch.from_numpy(np.concatenate([pos[s], euler_to_6d(eul[s]), [float(opn[s])]])).float()[None],
+            "trajectory": torch.from_numpy(np.concatenate([rel_xyz, rel_rot], axis=-1)).float(),
+            "trajectory_open": torch.from_numpy(opens).float()[:, None],
+            "trajectory_abs_xyz": torch.from_numpy(xyz).float(),
+            "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"]),
+            "frame": s, "next_keypose": e, "file": self.files[fi],
+        }
+        for name, (_, feats, masks) in self.embeddings.items():
+            text = sample["instruction"]
+            if text not in feats:
+                raise DataError(f"{self.root / 'embeddings' / name}.h5: has no embedding for {text!r}")
+            sample[f"text_{name}"] = torch.from_numpy(feats[text])
+            if masks is not None:
+                sample[f"text_{name}_mask"] = torch.from_numpy(masks[text])
+        return sample

@@ -1,0 +1,1 @@
+"""Frozen encoders: instruction text (CLIP per-token, S-BERT pooled)."""
