@@ -17,11 +17,8 @@ CALVIN_KEYS = {
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("desk")
-    cfg = CollectConfig(episodes=2, seed=7, chain_length=1)
-    summary = collect(out, cfg)
-    return out, cfg, summary
+def dataset(desk_data):
+    return desk_data
 
 
 def test_calvin_layout(dataset):

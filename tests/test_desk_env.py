@@ -97,3 +97,22 @@ def test_depth_backprojects_onto_blocks(desk, camera):
         pos, quat = pb.getBasePositionAndOrientation(desk.bodies.blocks[color], physicsClientId=desk.client)
         d = _distance_to_box(pts[mask], np.asarray(pos), quat, L.BLOCK_HALF_EXTENTS[color])
         assert np.median(d) < 0.005 and np.quantile(d, 0.9) < 0.01, (color, camera, np.median(d))
+
+
+def test_camera_geometry_matches_pybullet():
+    import pybullet as pb
+
+    view = pb.computeViewMatrix(C.STATIC_LOOK_FROM, C.STATIC_LOOK_AT, C.STATIC_UP)
+    np.testing.assert_allclose(C.STATIC_T_WORLD_CAM, C.view_to_pose(view), atol=1e-6)
+    robot_obs = np.array(L.DESK_SPOTS.neutral_robot_obs)
+    q = pb.getQuaternionFromEuler(robot_obs[3:6].tolist())
+    np.testing.assert_allclose(C.tcp_pose(robot_obs[:3], robot_obs[3:6])[:3, :3],
+                               np.array(pb.getMatrixFromQuaternion(q)).reshape(3, 3), atol=1e-9)
+
+
+def test_preprocessing_geometry_needs_no_simulator():
+    import subprocess
+    import sys
+
+    code = "import sys, el3dd_core.sim.cameras, el3dd_core.data.preprocess; assert 'pybullet' not in sys.modules"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

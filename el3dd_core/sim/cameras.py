@@ -10,7 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
+
+from el3dd_core.geometry.rotations import euler_to_matrix
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,8 @@ class CameraSpec:
         return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
 
     def projection_matrix(self) -> list[float]:
+        import pybullet as pb  # rendering only: the geometry below needs no simulator
+
         return pb.computeProjectionMatrixFOV(self.fov_deg, self.width / self.height, self.near, self.far)
 
 
@@ -68,9 +71,21 @@ def pose_to_view(T_world_cam: np.ndarray) -> list[float]:
     return list(np.linalg.inv(T_world_cam).T.reshape(-1))
 
 
+def look_at_pose(eye, target, up) -> np.ndarray:
+    """T_world_cam of an OpenGL camera at ``eye`` looking at ``target`` (pybullet's computeViewMatrix)."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = s, u, -f, eye
+    return T
+
+
 def static_pose() -> np.ndarray:
-    view = pb.computeViewMatrix(STATIC_LOOK_FROM, STATIC_LOOK_AT, STATIC_UP)
-    return view_to_pose(view)
+    return look_at_pose(STATIC_LOOK_FROM, STATIC_LOOK_AT, STATIC_UP)
 
 
 STATIC_T_WORLD_CAM = static_pose()
@@ -79,8 +94,7 @@ STATIC_T_WORLD_CAM = static_pose()
 def tcp_pose(tcp_pos, tcp_euler) -> np.ndarray:
     """T_world_tcp from robot_obs[0:3] and the Euler angles robot_obs[3:6] (pybullet convention)."""
     T = np.eye(4)
-    quat = pb.getQuaternionFromEuler(tuple(float(a) for a in tcp_euler))
-    T[:3, :3] = np.asarray(pb.getMatrixFromQuaternion(quat)).reshape(3, 3)
+    T[:3, :3] = euler_to_matrix(np.asarray(tcp_euler, dtype=np.float64))
     T[:3, 3] = tcp_pos
     return T
 

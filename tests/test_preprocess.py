@@ -1,0 +1,156 @@
+import shutil
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from el3dd_core.data.calvin_split import DataError
+from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset, lift_depth
+from el3dd_core.data.preprocess import PreprocessConfig, preprocess
+from el3dd_core.sim import cameras as C
+
+
+@pytest.fixture(scope="module")
+def processed(desk_data, tmp_path_factory, tiny_clip_name):
+    from el3dd_core.encoders.text import ClipTextEncoder, load_sbert
+
+    src = desk_data[0]
+    dst = tmp_path_factory.mktemp("pre")
+    encs = (load_sbert("minilm"), ClipTextEncoder(tiny_clip_name, None))
+    meta = preprocess(src, dst, PreprocessConfig(), text_encoders=encs)
+    return src, dst, meta
+
+
+def test_schema(processed):
+    src, dst, meta = processed
+    assert meta["segments"] == len(meta["files"]) >= 1 and meta["schema_version"] == 1
+    with h5py.File(dst / meta["files"][0], "r") as h:
+        t = h["rgb_static"].shape[0]
+        assert h["rgb_static"].dtype == np.uint8 and h["rgb_static"].chunks == (1, 200, 200, 3)
+        assert h["rgb_static"].compression == "lzf"
+        assert h["rgb_gripper"].shape == (t, 84, 84, 3) and h["depth_static"].shape == (t, 200, 200)
+        assert h["T_world_cam_gripper"].shape == (t, 4, 4) and h["intrinsics_static"].shape == (t, 3, 3)
+        assert h["robot_obs"].shape == (t, 15) and h["actions"].shape == (t, 7)
+        ids = h["frame_ids"][:]
+        assert h.attrs["task"] and h.attrs["instruction"] and h.attrs["scene"] == "desk"
+        k = h["keyposes"][:]
+        assert k[-1] == t - 1
+        with np.load(src / f"episode_{ids[3]:07d}.npz") as z:  # the frames are the source frames
+            np.testing.assert_array_equal(h["rgb_static"][3], z["rgb_static"])
+            np.testing.assert_array_equal(h["robot_obs"][3], z["robot_obs"])
+            np.testing.assert_allclose(h["T_world_cam_gripper"][3], C.gripper_pose(z["robot_obs"]))
+    assert (dst / "instructions.json").exists()
+    lo, hi = np.array(meta["position_bounds"]["min"]), np.array(meta["position_bounds"]["max"])
+    assert np.all(lo < 0) and np.all(hi > 0)
+
+
+def test_dataset_samples(processed):
+    _, dst, meta = processed
+    names = tuple(meta["embeddings"])
+    ds = EpisodeDataset(dst, DatasetConfig(embeddings=names))
+    s = ds[0]
+    assert s["rgb"].shape == (2, 3, 160, 160) and s["pcd"].shape == (2, 3, 160, 160)
+    assert s["trajectory"].shape == (19, 9) and s["trajectory_open"].shape == (19, 1) and s["curr_gripper"].shape == (1, 10)
+    assert s[f"text_{names[0]}"].shape == (384,)
+    assert s[f"text_{names[1]}"].shape == (77, 32) and s[f"text_{names[1]}_mask"].sum() >= 3
+    # Points lie in the workspace (static camera sees the table at z ~ 0.44).
+    z = s["pcd"][0, 2]
+    assert 0.3 < float(z.median()) < 0.7
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=2)
+    batch = next(iter(loader))
+    assert batch["rgb"].shape[0] == min(4, len(ds)) and len(batch["instruction"]) == batch["rgb"].shape[0]
+
+
+def test_rescale_augmentation_keeps_shapes_and_pairs_rgb_with_points(processed):
+    _, dst, _ = processed
+    ds = EpisodeDataset(dst, DatasetConfig(augment="rescale", rescale_range=(1.2, 1.2)))
+    plain = EpisodeDataset(dst, DatasetConfig())
+    a, b = ds[0], plain[0]
+    assert a["rgb"].shape == b["rgb"].shape and not torch.equal(a["rgb"], b["rgb"])
+    torch.testing.assert_close(a["trajectory"], b["trajectory"])
+
+
+def test_lift_depth_matches_numpy_backprojection():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 2.0, (200, 200))
+    T = C.STATIC_T_WORLD_CAM
+    ref = C.backproject(depth, C.STATIC, T)
+    got = lift_depth(torch.from_numpy(depth)[None], torch.from_numpy(C.STATIC.intrinsics)[None], torch.from_numpy(T)[None])
+    np.testing.assert_allclose(got[0].permute(1, 2, 0).numpy(), ref, atol=1e-9)
+
+
+def test_resume_does_not_redo_finished_files(processed, tiny_clip_name):
+    src, dst, meta = processed
+    f = dst / meta["files"][0]
+    before = f.stat().st_mtime_ns
+    again = preprocess(src, dst, PreprocessConfig())
+    assert f.stat().st_mtime_ns == before and again["segments"] == meta["segments"]
+
+
+def _copy_split(src, tmp_path):
+    dst = tmp_path / "split"
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".episodes"))
+    return dst
+
+
+def _first_frame(split):
+    return int(np.load(split / "ep_start_end_ids.npy")[0, 0])
+
+
+def _corrupt(kind, split):
+    f = split / f"episode_{_first_frame(split):07d}.npz"
+    if kind == "truncated":
+        f.write_bytes(f.read_bytes()[:500])
+    elif kind == "missing_keys":
+        with np.load(f) as z:
+            d = {k: z[k] for k in z.files if k != "robot_obs"}
+        np.savez(f, **d)
+    elif kind == "wrong_shape":
+        with np.load(f) as z:
+            d = dict(z)
+        d["rgb_static"] = d["rgb_static"][:100]
+        np.savez(f, **d)
+    elif kind == "nan_depth":
+        with np.load(f) as z:
+            d = dict(z)
+        d["depth_static"][5, 5] = np.nan
+        np.savez(f, **d)
+    elif kind == "missing_frame":
+        f.unlink()
+    elif kind == "unknown_task":
+        p = split / "lang_annotations" / "auto_lang_ann.npy"
+        a = np.load(p, allow_pickle=True).item()
+        a["language"]["task"][0] = "juggle_blocks"
+        np.save(p, a, allow_pickle=True)
+    return f
+
+
+@pytest.mark.parametrize("kind,problem", [("truncated", "corrupt or truncated"), ("missing_keys", "missing keys robot_obs"),
+                                          ("wrong_shape", "rgb_static has shape"), ("nan_depth", "depth_static holds NaN"),
+                                          ("missing_frame", "missing frame"), ("unknown_task", "unknown task 'juggle_blocks'")])
+def test_bad_data_is_named(desk_data, tmp_path, kind, problem):
+    split = _copy_split(desk_data[0], tmp_path)
+    f = _corrupt(kind, split)
+    with pytest.raises(DataError, match=problem) as e:
+        preprocess(split, tmp_path / "out", PreprocessConfig())
+    assert str(f.name if kind != "unknown_task" else "auto_lang_ann.npy") in str(e.value)
+    meta = preprocess(split, tmp_path / "out2", PreprocessConfig(skip_bad=True))
+    assert len(meta["bad_segments"]) == 1 and problem.split("'")[0] in meta["bad_segments"][0]["problem"]
+    assert not list((tmp_path / "out").rglob("*.tmp*"))  # no half-written file left behind
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "preprocess", str(tmp_path / "nope"), "--out", str(tmp_path / "o"),
+                        "--text-encoders", "none"], capture_output=True, text=True)
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "no such folder" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "preprocess", str(tmp_path), "--out", str(tmp_path / "o"),
+                        "--text-encoders", "bert"], capture_output=True, text=True)
+    assert r.returncode == 1 and "unknown encoder" in r.stderr
+
+
+def test_dataset_refuses_unprocessed_folder(tmp_path):
+    with pytest.raises(DataError, match="not a preprocessed"):
+        EpisodeDataset(tmp_path)

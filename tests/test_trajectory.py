@@ -1,0 +1,48 @@
+import numpy as np
+import pytest
+
+from el3dd_core.geometry.trajectory import keyposes, relative_targets, resample
+
+
+def _segment():
+    t = np.linspace(0, 1, 60)
+    pos = np.stack([0.3 * t, 0.1 * np.sin(3 * t), 0.5 + 0.05 * t], axis=-1)
+    pos[30:] += 0.05 * np.linspace(0, 1, 30)[:, None] ** 2  # a sharp change of direction at 30
+    euler = np.stack([np.full(60, np.pi), np.zeros(60), np.pi / 2 + 0.5 * t], axis=-1)
+    grip = np.ones(60, bool)
+    grip[45:] = False
+    return pos, euler, grip
+
+
+def test_keyposes_include_gripper_change_and_last_frame():
+    pos, _, grip = _segment()
+    k = keyposes(pos, grip)
+    assert k[-1] == 59 and 45 in k and 44 in k and 0 not in k
+    assert np.all(np.diff(k) > 0)
+    peaks = [x for x in k if x not in (44, 45, 59)]
+    assert all(abs(a - b) >= 5 for a in peaks for b in peaks if a != b)
+
+
+def test_resample_ends_on_the_keypose():
+    pos, euler, grip = _segment()
+    xyz, mats, opens = resample(pos, euler, grip, 10, 40, 20)
+    assert xyz.shape == (19, 3) and mats.shape == (19, 3, 3) and opens.shape == (19,)
+    np.testing.assert_allclose(xyz[-1], pos[40], atol=1e-12)
+    assert np.linalg.norm(xyz[0] - pos[10]) > 0  # the current pose is dropped
+    xyz2, _, opens2 = resample(pos, euler, grip, 40, 50, 20)
+    assert opens2[0] == 1 and opens2[-1] == 0
+
+
+def test_relative_targets_are_translation_invariant():
+    pos, euler, grip = _segment()
+    xyz, _, _ = resample(pos, euler, grip, 0, 30)
+    a, ra = relative_targets(xyz, euler[1:20], pos[0], euler[0])
+    b, rb = relative_targets(xyz + 1.0, euler[1:20], pos[0] + 1.0, euler[0])
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_allclose(ra, rb)
+
+
+def test_bad_range():
+    pos, euler, grip = _segment()
+    with pytest.raises(ValueError):
+        resample(pos, euler, grip, 30, 30)
