@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.embeddings import read_embeddings
-from el3dd_core.geometry.rotations import euler_to_6d
+from el3dd_core.geometry.rotations import euler_to_6d, matrix_to_euler
 from el3dd_core.geometry.trajectory import relative_targets, resample
 
 
@@ -90,6 +90,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             self.embeddings[name] = read_embeddings(path)
         self.seed = seed
         self._handles: dict[int, h5py.File] = {}
+        self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each)
         self._pid = None
 
     def __len__(self) -> int:
@@ -97,17 +98,27 @@ class EpisodeDataset(torch.utils.data.Dataset):
 
     def _file(self, fi: int) -> h5py.File:
         if self._pid != os.getpid():  # a DataLoader worker: never share h5 handles across processes
-            self._handles, self._pid = {}, os.getpid()
+            self._handles, self._small, self._pid = {}, {}, os.getpid()
         if fi not in self._handles:
-            self._handles[fi] = h5py.File(self.root / self.files[fi], "r")
+            if len(self._handles) >= self.MAX_OPEN_FILES:  # bound memory and file descriptors
+                old = next(iter(self._handles))
+                self._handles.pop(old).close()
+                self._small.pop(old, None)
+            h = self._handles[fi] = h5py.File(self.root / self.files[fi], "r")
+            small = {"robot_obs": h["robot_obs"][:], "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"])}
+            for cam in self.cfg.cameras:
+                small[f"rgb_{cam}"], small[f"depth_{cam}"] = h[f"rgb_{cam}"], h[f"depth_{cam}"]  # cached handles
+                small[f"K_{cam}"] = torch.from_numpy(h[f"intrinsics_{cam}"][:]).float()
+                small[f"T_{cam}"] = torch.from_numpy(h[f"T_world_cam_{cam}"][:]).float()
+            self._small[fi] = small
         return self._handles[fi]
 
-    def _camera(self, h: h5py.File, cam: str, t: int) -> tuple[torch.Tensor, torch.Tensor]:
-        rgb = torch.from_numpy(h[f"rgb_{cam}"][t]).permute(2, 0, 1).float().div_(255.0)[None]
-        depth = torch.from_numpy(h[f"depth_{cam}"][t].astype(np.float32))[None]
-        K = torch.from_numpy(h[f"intrinsics_{cam}"][t])[None]
-        T = torch.from_numpy(h[f"T_world_cam_{cam}"][t])[None]
-        pts = lift_depth(depth.double(), K.double(), T).float()
+    MAX_OPEN_FILES = 64
+
+    def _camera(self, h: h5py.File, small: dict, cam: str, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        rgb = torch.from_numpy(small[f"rgb_{cam}"][t]).permute(2, 0, 1).float().div_(255.0)[None]
+        depth = torch.from_numpy(small[f"depth_{cam}"][t].astype(np.float32))[None]
+        pts = lift_depth(depth, small[f"K_{cam}"][t : t + 1], small[f"T_{cam}"][t : t + 1])
         size = self.cfg.resize
         if rgb.shape[-1] != size:
             rgb = F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False)
@@ -131,15 +142,14 @@ class EpisodeDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         fi, s, e = self.index[i]
         h = self._file(fi)
-        robot = h["robot_obs"][:]
+        small = self._small[fi]
+        robot = small["robot_obs"]
         pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
-        rgbs, ptss = zip(*(self._camera(h, c, s) for c in self.cfg.cameras))
+        rgbs, ptss = zip(*(self._camera(h, small, c, s) for c in self.cfg.cameras))
         rgb, pts = torch.stack(rgbs), torch.stack(ptss)
         if self.cfg.augment == "rescale":
             rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, torch.initial_seed() % (2**31)]))
         xyz, mats, opens = resample(pos, eul, opn, s, e, self.cfg.num_poses)
-        from el3dd_core.geometry.rotations import matrix_to_euler
-
         rel_xyz, rel_rot = relative_targets(xyz, matrix_to_euler(mats), pos[s], eul[s])
         sample = {
             "rgb": rgb, "pcd": pts,
@@ -147,7 +157,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             "trajectory": torch.from_numpy(np.concatenate([rel_xyz, rel_rot], axis=-1)).float(),
             "trajectory_open": torch.from_numpy(opens).float()[:, None],
             "trajectory_abs_xyz": torch.from_numpy(xyz).float(),
-            "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"]),
+            "instruction": small["instruction"], "task": small["task"],
             "frame": s, "next_keypose": e, "file": self.files[fi],
         }
         for name, (_, feats, masks) in self.embeddings.items():
