@@ -154,3 +154,16 @@ def test_cli_errors_are_one_line(tmp_path):
 def test_dataset_refuses_unprocessed_folder(tmp_path):
     with pytest.raises(DataError, match="not a preprocessed"):
         EpisodeDataset(tmp_path)
+
+
+def test_precomputed_targets_equal_recomputed(processed):
+    _, dst, _ = processed
+    stored = EpisodeDataset(dst, DatasetConfig())
+    other = EpisodeDataset(dst, DatasetConfig(num_poses=12))  # not stored: computed on the fly
+    assert other[0]["trajectory"].shape == (11, 9)
+    from el3dd_core.geometry.trajectory import sample_targets
+
+    fi, s, e = stored.index[1]
+    with h5py.File(dst / stored.files[fi], "r") as h:
+        ref = sample_targets(h["robot_obs"][:], s, e, 20)
+    torch.testing.assert_close(stored[1]["trajectory"], torch.from_numpy(ref["trajectory"]).float())

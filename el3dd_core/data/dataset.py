@@ -21,8 +21,8 @@ import torch.nn.functional as F
 
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.embeddings import read_embeddings
-from el3dd_core.geometry.rotations import euler_to_6d, matrix_to_euler
-from el3dd_core.geometry.trajectory import relative_targets, resample
+from el3dd_core.geometry.rotations import euler_to_6d
+from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
 
 
 @dataclass
@@ -80,8 +80,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         for fi, name in enumerate(self.files):
             with h5py.File(self.root / name, "r") as h:
                 keys = h["keyposes"][:]
-            starts = np.concatenate([[0], keys[:-1]])
-            self.index += [(fi, int(s), int(e)) for s, e in zip(starts, keys) if e > s]
+            self.index += [(fi, s, e) for s, e in sample_intervals(keys)]
         self.embeddings = {}
         for name in self.cfg.embeddings:
             path = self.root / "embeddings" / f"{name}.h5"
@@ -106,6 +105,10 @@ class EpisodeDataset(torch.utils.data.Dataset):
                 self._small.pop(old, None)
             h = self._handles[fi] = h5py.File(self.root / self.files[fi], "r")
             small = {"robot_obs": h["robot_obs"][:], "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"])}
+            t = h.get("targets")
+            if t is not None and int(t.attrs["num_poses"]) == self.cfg.num_poses:  # else recomputed per sample
+                small["targets"] = {int(a): j for j, a in enumerate(t["start"][:])}
+                small["target_arrays"] = {k: t[k][:] for k in ("trajectory", "open", "abs_xyz")}
             for cam in self.cfg.cameras:
                 small[f"rgb_{cam}"], small[f"depth_{cam}"] = h[f"rgb_{cam}"], h[f"depth_{cam}"]  # cached handles
                 small[f"K_{cam}"] = torch.from_numpy(h[f"intrinsics_{cam}"][:]).float()
@@ -149,14 +152,17 @@ class EpisodeDataset(torch.utils.data.Dataset):
         rgb, pts = torch.stack(rgbs), torch.stack(ptss)
         if self.cfg.augment == "rescale":
             rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, torch.initial_seed() % (2**31)]))
-        xyz, mats, opens = resample(pos, eul, opn, s, e, self.cfg.num_poses)
-        rel_xyz, rel_rot = relative_targets(xyz, matrix_to_euler(mats), pos[s], eul[s])
+        if "targets" in small:
+            j = small["targets"][s]
+            tg = {k: v[j] for k, v in small["target_arrays"].items()}
+        else:
+            tg = sample_targets(robot, s, e, self.cfg.num_poses)
         sample = {
             "rgb": rgb, "pcd": pts,
             "curr_gripper": torch.from_numpy(np.concatenate([pos[s], euler_to_6d(eul[s]), [float(opn[s])]])).float()[None],
-            "trajectory": torch.from_numpy(np.concatenate([rel_xyz, rel_rot], axis=-1)).float(),
-            "trajectory_open": torch.from_numpy(opens).float()[:, None],
-            "trajectory_abs_xyz": torch.from_numpy(xyz).float(),
+            "trajectory": torch.from_numpy(np.asarray(tg["trajectory"], dtype=np.float32)),
+            "trajectory_open": torch.from_numpy(np.asarray(tg["open"], dtype=np.float32))[:, None],
+            "trajectory_abs_xyz": torch.from_numpy(np.asarray(tg["abs_xyz"], dtype=np.float32)),
             "instruction": small["instruction"], "task": small["task"],
             "frame": s, "next_keypose": e, "file": self.files[fi],
         }

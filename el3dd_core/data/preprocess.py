@@ -18,7 +18,7 @@ import numpy as np
 
 from el3dd_core.data.embeddings import embedding_file, write_embeddings
 from el3dd_core.data.calvin_split import DataError, Segment, check_task, read_frame, read_segments, resolve_split, scene_of
-from el3dd_core.geometry.trajectory import keyposes, resample
+from el3dd_core.geometry.trajectory import keyposes, sample_intervals, sample_targets
 from el3dd_core.io import atomic_path, write_json
 from el3dd_core.sim import cameras as C
 
@@ -54,19 +54,6 @@ def episode_path(dst: Path, seg: Segment) -> Path:
     return dst / "episodes" / f"ann_{seg.index:06d}.h5"
 
 
-def _relative_bounds(robot_obs: np.ndarray, keys: np.ndarray, num_poses: int) -> tuple[np.ndarray, np.ndarray]:
-    """Min/max of the trajectory xyz relative to the gripper at each sample's start frame."""
-    pos, eul, opn = robot_obs[:, :3], robot_obs[:, 3:6], robot_obs[:, 14] > 0
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    starts = np.concatenate([[0], keys[:-1]])
-    for s, e in zip(starts, keys):
-        if e > s:
-            xyz, _, _ = resample(pos, eul, opn, int(s), int(e), num_poses)
-            rel = xyz - pos[int(s)]
-            lo, hi = np.minimum(lo, rel.min(0)), np.maximum(hi, rel.max(0))
-    return lo, hi
-
-
 def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfig) -> dict:
     """Read, validate and write one segment atomically; returns its summary for meta.json."""
     check_task(seg, split_dir)
@@ -98,7 +85,17 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
             h.create_dataset("T_world_cam_gripper", data=gripper_T)
             h.create_dataset("frame_ids", data=np.arange(seg.start, seg.end + 1, dtype=np.int64))
             h.create_dataset("keyposes", data=keys)
-    lo, hi = _relative_bounds(robot, keys, cfg.num_poses)
+            # Training targets, precomputed so that a training step only reads them.
+            pairs = sample_intervals(keys)
+            targets = [sample_targets(robot, a, b, cfg.num_poses) for a, b in pairs]
+            g = h.create_group("targets")
+            g.attrs["num_poses"] = cfg.num_poses
+            g.create_dataset("start", data=np.array([a for a, _ in pairs], dtype=np.int64))
+            g.create_dataset("end", data=np.array([b for _, b in pairs], dtype=np.int64))
+            for k in ("trajectory", "open", "abs_xyz"):
+                g.create_dataset(k, data=np.stack([tg[k] for tg in targets]).astype(np.float32))
+    rel = np.concatenate([tg["trajectory"][:, :3] for tg in targets]) if targets else np.zeros((1, 3))
+    lo, hi = rel.min(0), rel.max(0)
     return {"index": seg.index, "file": str(out.relative_to(dst)), "frames": t, "task": seg.task,
             "instruction": seg.instruction, "keyposes": len(keys), "rel_min": lo.tolist(), "rel_max": hi.tolist(),
             "actions_sum": stack["actions"].sum(0).tolist(), "actions_sq": (stack["actions"] ** 2).sum(0).tolist(),

@@ -66,3 +66,24 @@ def relative_targets(xyz: np.ndarray, tcp_euler_traj: np.ndarray, current_pos: n
     rel_xyz = xyz - np.asarray(current_pos)[None]
     rel_euler = wrap_angle(np.asarray(tcp_euler_traj) - np.asarray(current_euler)[None])
     return rel_xyz, matrix_to_6d(euler_to_matrix(rel_euler))
+
+
+def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int = 20) -> dict[str, np.ndarray]:
+    """The training target of the sample observed at ``start``: the resampled trajectory to ``end``.
+
+    ``trajectory`` (P, 9) = xyz relative to the gripper at ``start`` + 6D relative rotation;
+    ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3). Uses robot_obs' TCP pose and its
+    last gripper action (index 14).
+    """
+    from el3dd_core.geometry.rotations import matrix_to_euler
+
+    pos, eul, opn = robot_obs[:, :3], robot_obs[:, 3:6], robot_obs[:, 14] > 0
+    xyz, mats, opens = resample(pos, eul, opn, start, end, num_poses)
+    rel_xyz, rel_rot = relative_targets(xyz, matrix_to_euler(mats), pos[start], eul[start])
+    return {"trajectory": np.concatenate([rel_xyz, rel_rot], axis=-1), "open": opens, "abs_xyz": xyz}
+
+
+def sample_intervals(keys: np.ndarray) -> list[tuple[int, int]]:
+    """(observed frame, next keypose) pairs of a segment: frame 0 and every keypose but the last."""
+    starts = np.concatenate([[0], np.asarray(keys)[:-1]])
+    return [(int(s), int(e)) for s, e in zip(starts, keys) if e > s]
