@@ -45,7 +45,7 @@ def collect(
         check_out_dir(out, cfg)
     except CollectError as e:
         fail(str(e))
-    columns = [TextColumn("[bold]collect[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+    columns = [TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, console=console, transient=False) as progress:
         bar = progress.add_task("collect", total=episodes, info="")
@@ -85,6 +85,9 @@ def preprocess(
                                     help="Hub name, local path, or 'minilm' (the packaged offline all-MiniLM-L6-v2)."),
     clip_model: str = typer.Option("ViT-B-32", "--clip-model", help="open_clip model name for the CLIP text tokens."),
     clip_weights: str = typer.Option("openai", "--clip-weights", help="open_clip pretrained tag, a local file, or 'random'."),
+    feature_cache: str = typer.Option("none", "--feature-cache",
+                                      help="Cache a frozen CLIP ResNet's features (e.g. RN50) per sample; 'none' to skip."),
+    feature_weights: str = typer.Option("openai", "--feature-weights", help="Weights of that backbone: tag, file or 'random'."),
 ) -> None:
     """Convert CALVIN-format data into h5 episodes with targets, camera parameters and instruction embeddings."""
     from el3dd_core.data.calvin_split import DataError, read_segments, resolve_split
@@ -106,9 +109,14 @@ def preprocess(
                 encoders.append(load_sbert(sbert_model))
             else:
                 encoders.append(ClipTextEncoder(clip_model, None if clip_weights == "random" else clip_weights))
+        trunk = None
+        if feature_cache != "none":
+            from el3dd_core.encoders.image import ClipResNetTrunk
+
+            trunk = ClipResNetTrunk(feature_cache, None if feature_weights == "random" else feature_weights)
     except (DataError, EncoderError) as e:
         fail(str(e))
-    columns = [TextColumn("[bold]preprocess[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+    columns = [TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, console=console) as progress:
         bar = progress.add_task("preprocess", total=total, info="")
@@ -128,6 +136,11 @@ def preprocess(
             progress.stop()
             console.print(f"interrupted: finished segments are kept; run the same command again to resume ({out})")
             raise typer.Exit(code=130)
+        if trunk is not None:
+            from el3dd_core.data.feature_cache import write_feature_cache
+
+            cache_bar = progress.add_task("features", total=meta["segments"], info=trunk.backbone_id)
+            write_feature_cache(out, trunk, on_file=lambda _: progress.update(cache_bar, advance=1))
     for b in meta["bad_segments"]:
         console.print(f"skipped: {b['problem']}", highlight=False, soft_wrap=True)
     console.print(f"preprocessed {meta['segments']} segments, {meta['frames']} frames -> {out}"

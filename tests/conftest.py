@@ -47,3 +47,18 @@ def tiny_clip_name(tmp_path_factory):
     (d / "el3dd-tiny-clip.json").write_text(json.dumps(cfg))
     open_clip.add_model_config(d / "el3dd-tiny-clip.json")
     return "el3dd-tiny-clip"
+
+
+@pytest.fixture(scope="session")
+def tiny_rn_name(tmp_path_factory):
+    """A random-weight CLIP ResNet with [1, 1, 1, 1] layers of width 8 (res3 = 64 channels)."""
+    import json
+
+    import open_clip
+
+    d = tmp_path_factory.mktemp("rncfg")
+    cfg = {"embed_dim": 32, "vision_cfg": {"image_size": 64, "layers": [1, 1, 1, 1], "width": 8},
+           "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1}}
+    (d / "el3dd-tiny-rn.json").write_text(json.dumps(cfg))
+    open_clip.add_model_config(d / "el3dd-tiny-rn.json")
+    return "el3dd-tiny-rn"

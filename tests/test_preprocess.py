@@ -167,3 +167,25 @@ def test_precomputed_targets_equal_recomputed(processed):
     with h5py.File(dst / stored.files[fi], "r") as h:
         ref = sample_targets(h["robot_obs"][:], s, e, 20)
     torch.testing.assert_close(stored[1]["trajectory"], torch.from_numpy(ref["trajectory"]).float())
+
+
+def test_feature_cache(processed, tiny_rn_name):
+    from el3dd_core.data.feature_cache import write_feature_cache
+    from el3dd_core.encoders.image import ClipResNetTrunk
+
+    _, dst, meta = processed
+    trunk = ClipResNetTrunk(tiny_rn_name, None)
+    assert write_feature_cache(dst, trunk) == meta["segments"]
+    assert write_feature_cache(dst, trunk) == 0  # resumable: nothing redone
+    ds = EpisodeDataset(dst, DatasetConfig(feature_cache=trunk.backbone_id))
+    plain = EpisodeDataset(dst, DatasetConfig())
+    s, p = ds[1], plain[1]
+    assert "rgb" not in s and set(s["features"]) == {"res3", "res4", "res5"}
+    assert s["features"]["res3"].shape == (2, trunk.channels["res3"], 20, 20)
+    torch.testing.assert_close(s["pcd"], p["pcd"])
+    fresh = trunk(p["rgb"])["res3"]  # the cache equals running the frozen trunk on the same images
+    torch.testing.assert_close(s["features"]["res3"], fresh, atol=2e-2, rtol=2e-2)
+    with pytest.raises(ValueError, match="un-augmented"):
+        DatasetConfig(feature_cache=trunk.backbone_id, augment="rescale")
+    with pytest.raises(DataError, match="no cached features"):
+        EpisodeDataset(dst, DatasetConfig(feature_cache="clip-RN50-openai"))

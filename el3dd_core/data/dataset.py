@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.embeddings import read_embeddings
+from el3dd_core.encoders.image import prepare_rgb
 from el3dd_core.geometry.rotations import euler_to_6d
 from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
 
@@ -32,6 +33,8 @@ class DatasetConfig:
     image_size: every camera is resized to ``resize`` px, then cropped to rows/cols ``crop``.
     augment: ``"none"`` or ``"rescale"`` (3DDA's joint random rescale of RGB and points).
     embeddings: names of files in ``DST/embeddings/`` (without .h5) to attach per sample.
+    feature_cache: a backbone id under ``DST/features/``: samples then carry its cached features
+        (``features``: level -> (n_cameras, C, h, w)) instead of ``rgb``. Needs ``augment="none"``.
     """
 
     cameras: tuple[str, ...] = ("static", "gripper")
@@ -41,8 +44,12 @@ class DatasetConfig:
     augment: str = "none"
     rescale_range: tuple[float, float] = (0.75, 1.25)
     embeddings: tuple[str, ...] = ()
+    feature_cache: str | None = None
 
     def __post_init__(self):
+        if self.feature_cache and self.augment != "none":
+            raise ValueError("the feature cache holds features of un-augmented images: use augment='none' with it, "
+                             "or train without the cache")
         if not self.cameras or any(c not in ("static", "gripper") for c in self.cameras):
             raise ValueError(f"cameras must be a non-empty subset of static, gripper; got {self.cameras}")
         lo, hi = self.crop
@@ -87,6 +94,13 @@ class EpisodeDataset(torch.utils.data.Dataset):
             if not path.exists():
                 raise DataError(f"{path}: no such embedding file (preprocess with the matching --text-encoders)")
             self.embeddings[name] = read_embeddings(path)
+        if self.cfg.feature_cache:
+            from el3dd_core.data.feature_cache import cache_path
+
+            missing = [f for f in self.files if not cache_path(self.root, self.cfg.feature_cache, f).exists()]
+            if missing:
+                raise DataError(f"{cache_path(self.root, self.cfg.feature_cache, missing[0])}: no cached features "
+                                f"({len(missing)} episodes lack them; preprocess with --feature-cache)")
         self.seed = seed
         self._handles: dict[int, h5py.File] = {}
         self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each)
@@ -102,7 +116,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
             if len(self._handles) >= self.MAX_OPEN_FILES:  # bound memory and file descriptors
                 old = next(iter(self._handles))
                 self._handles.pop(old).close()
-                self._small.pop(old, None)
+                gone = self._small.pop(old, {})
+                if "cache" in gone:
+                    gone["cache"].close()
             h = self._handles[fi] = h5py.File(self.root / self.files[fi], "r")
             small = {"robot_obs": h["robot_obs"][:], "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"])}
             t = h.get("targets")
@@ -113,21 +129,26 @@ class EpisodeDataset(torch.utils.data.Dataset):
                 small[f"rgb_{cam}"], small[f"depth_{cam}"] = h[f"rgb_{cam}"], h[f"depth_{cam}"]  # cached handles
                 small[f"K_{cam}"] = torch.from_numpy(h[f"intrinsics_{cam}"][:]).float()
                 small[f"T_{cam}"] = torch.from_numpy(h[f"T_world_cam_{cam}"][:]).float()
+            if self.cfg.feature_cache:
+                from el3dd_core.data.feature_cache import cache_path
+
+                c = h5py.File(cache_path(self.root, self.cfg.feature_cache, self.files[fi]), "r")
+                small["cache"] = c
+                small["cache_rows"] = {int(t): j for j, t in enumerate(c["frames"][:])}
             self._small[fi] = small
         return self._handles[fi]
 
     MAX_OPEN_FILES = 64
 
-    def _camera(self, h: h5py.File, small: dict, cam: str, t: int) -> tuple[torch.Tensor, torch.Tensor]:
-        rgb = torch.from_numpy(small[f"rgb_{cam}"][t]).permute(2, 0, 1).float().div_(255.0)[None]
+    def _camera(self, h: h5py.File, small: dict, cam: str, t: int) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """(rgb (3, h, w) or None when features are cached, world points (3, h, w)) of one camera."""
+        size, (lo, hi) = self.cfg.resize, self.cfg.crop
+        rgb = None if "cache" in small else prepare_rgb(small[f"rgb_{cam}"][t], size, (lo, hi))
         depth = torch.from_numpy(small[f"depth_{cam}"][t].astype(np.float32))[None]
         pts = lift_depth(depth, small[f"K_{cam}"][t : t + 1], small[f"T_{cam}"][t : t + 1])
-        size = self.cfg.resize
-        if rgb.shape[-1] != size:
-            rgb = F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False)
+        if pts.shape[-1] != size:
             pts = F.interpolate(pts, size=(size, size), mode="nearest")
-        lo, hi = self.cfg.crop
-        return rgb[0, :, lo:hi, lo:hi], pts[0, :, lo:hi, lo:hi]
+        return rgb, pts[0, :, lo:hi, lo:hi]
 
     def _rescale(self, rgb: torch.Tensor, pts: torch.Tensor, rng: np.random.Generator):
         """3DDA's augmentation: the same random rescale of RGB and points, cropped/padded back."""
@@ -149,7 +170,8 @@ class EpisodeDataset(torch.utils.data.Dataset):
         robot = small["robot_obs"]
         pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
         rgbs, ptss = zip(*(self._camera(h, small, c, s) for c in self.cfg.cameras))
-        rgb, pts = torch.stack(rgbs), torch.stack(ptss)
+        pts = torch.stack(ptss)
+        rgb = None if rgbs[0] is None else torch.stack(rgbs)
         if self.cfg.augment == "rescale":
             rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, torch.initial_seed() % (2**31)]))
         if "targets" in small:
@@ -158,7 +180,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         else:
             tg = sample_targets(robot, s, e, self.cfg.num_poses)
         sample = {
-            "rgb": rgb, "pcd": pts,
+            "pcd": pts,
             "curr_gripper": torch.from_numpy(np.concatenate([pos[s], euler_to_6d(eul[s]), [float(opn[s])]])).float()[None],
             "trajectory": torch.from_numpy(np.asarray(tg["trajectory"], dtype=np.float32)),
             "trajectory_open": torch.from_numpy(np.asarray(tg["open"], dtype=np.float32))[:, None],
@@ -166,6 +188,12 @@ class EpisodeDataset(torch.utils.data.Dataset):
             "instruction": small["instruction"], "task": small["task"],
             "frame": s, "next_keypose": e, "file": self.files[fi],
         }
+        if rgb is not None:
+            sample["rgb"] = rgb
+        else:
+            c, row = small["cache"], small["cache_rows"][s]
+            sample["features"] = {lv: torch.stack([torch.from_numpy(c[f"{cam}/{lv}"][row]).float() for cam in self.cfg.cameras])
+                                  for lv in c.attrs["levels"]}
         for name, (_, feats, masks) in self.embeddings.items():
             text = sample["instruction"]
             if text not in feats:
