@@ -1,0 +1,124 @@
+"""DDPM and DDIM noise schedulers, separate from the model (as in diffusers).
+
+Matches diffusers' ``DDPMScheduler`` (variance "fixed_small") and ``DDIMScheduler`` (eta 0 by default,
+``set_alpha_to_one``, epsilon taken from the unclipped prediction) with "leading" timestep
+spacing, which is what 3DDA uses; ``tests/test_scheduler.py`` checks parity to 1e-6 when diffusers
+is installed. 3DDA: 25 training = 25 inference steps; positions ``scaled_linear``, rotations
+``squaredcos_cap_v2``; epsilon prediction; samples clipped to [-1, 1].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+
+
+@dataclass
+class SchedulerConfig:
+    """kind: "ddpm" (stochastic) or "ddim" (deterministic for eta = 0).
+    prediction_type: "epsilon" (the model predicts the noise) or "sample" (the clean sample).
+    clip_sample_range: clip the predicted clean sample to +-range; None disables clipping.
+    """
+
+    kind: str = "ddpm"
+    num_train_timesteps: int = 25
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    beta_schedule: str = "scaled_linear"
+    prediction_type: str = "epsilon"
+    clip_sample_range: float | None = 1.0
+    eta: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in ("ddpm", "ddim"):
+            raise ValueError(f"kind must be 'ddpm' or 'ddim', got {self.kind!r}")
+        if self.beta_schedule not in BETA_SCHEDULES:
+            raise ValueError(f"beta_schedule must be one of {BETA_SCHEDULES}, got {self.beta_schedule!r}")
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
+        if self.num_train_timesteps < 1:
+            raise ValueError("num_train_timesteps must be >= 1")
+        if not 0 < self.beta_start < self.beta_end < 1:
+            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
+        if self.eta < 0:
+            raise ValueError("eta must be >= 0")
+
+
+def make_betas(cfg: SchedulerConfig) -> torch.Tensor:
+    n = cfg.num_train_timesteps
+    if cfg.beta_schedule == "linear":
+        return torch.linspace(cfg.beta_start, cfg.beta_end, n, dtype=torch.float32)
+    if cfg.beta_schedule == "scaled_linear":
+        return torch.linspace(cfg.beta_start**0.5, cfg.beta_end**0.5, n, dtype=torch.float32) ** 2
+
+    def alpha_bar(t: float) -> float:
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    betas = [min(1 - alpha_bar((i + 1) / n) / alpha_bar(i / n), 0.999) for i in range(n)]
+    return torch.tensor(betas, dtype=torch.float32)
+
+
+class NoiseScheduler:
+    def __init__(self, cfg: SchedulerConfig | None = None, **overrides):
+        self.cfg = cfg or SchedulerConfig(**overrides)
+        self.betas = make_betas(self.cfg)
+        self.alphas_cumprod = torch.cumprod(1.0 - self.betas, dim=0)
+        self.set_timesteps(self.cfg.num_train_timesteps)
+
+    def to_dict(self) -> dict:
+        return asdict(self.cfg)
+
+    def set_timesteps(self, num_inference_steps: int) -> None:
+        n_train = self.cfg.num_train_timesteps
+        if not 1 <= num_inference_steps <= n_train:
+            raise ValueError(f"inference steps must be in 1..{n_train}, got {num_inference_steps}")
+        self.num_inference_steps = num_inference_steps
+        self.step_ratio = n_train // num_inference_steps
+        self.timesteps = torch.arange(0, num_inference_steps).mul(self.step_ratio).flip(0).long()
+
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """q(x_t | x_0) for a batch of timesteps ``t`` (B,)."""
+        ac = self.alphas_cumprod.to(x0.device, x0.dtype)[t]
+        shape = (-1,) + (1,) * (x0.dim() - 1)
+        return ac.sqrt().view(shape) * x0 + (1 - ac).sqrt().view(shape) * noise
+
+    def _clip(self, x: torch.Tensor) -> torch.Tensor:
+        r = self.cfg.clip_sample_range
+        return x if r is None else x.clamp(-r, r)
+
+    def step(self, model_output: torch.Tensor, t: int, sample: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """x_t -> x_{t-step_ratio} (one reverse step)."""
+        t = int(t)
+        prev = t - self.step_ratio
+        ac = self.alphas_cumprod
+        a_t = ac[t]
+        a_prev = ac[prev] if prev >= 0 else torch.tensor(1.0)
+        b_t, b_prev = 1 - a_t, 1 - a_prev
+        if self.cfg.prediction_type == "epsilon":
+            x0 = (sample - b_t.sqrt() * model_output) / a_t.sqrt()
+            eps = model_output
+        else:
+            x0 = model_output
+            eps = (sample - a_t.sqrt() * model_output) / b_t.sqrt()
+        x0 = self._clip(x0)
+        if self.cfg.kind == "ddpm":
+            alpha_t = a_t / a_prev
+            beta_t = 1 - alpha_t
+            mean = (a_prev.sqrt() * beta_t / b_t) * x0 + (alpha_t.sqrt() * b_prev / b_t) * sample
+            if t > 0:
+                var = torch.clamp(b_prev / b_t * beta_t, min=1e-20)
+                noise = torch.randn(sample.shape, generator=generator, dtype=sample.dtype, device=sample.device)
+                mean = mean + var.sqrt() * noise
+            return mean
+        var = (b_prev / b_t) * (1 - a_t / a_prev)
+        std = self.cfg.eta * var.sqrt()
+        out = a_prev.sqrt() * x0 + (1 - a_prev - std**2).sqrt() * eps
+        if self.cfg.eta > 0:
+            noise = torch.randn(sample.shape, generator=generator, dtype=sample.dtype, device=sample.device)
+            out = out + std * noise
+        return out
