@@ -1,0 +1,108 @@
+"""Typed policy configuration with presets (``3dda-calvin``: the reference sizes; ``desk-cpu``: small)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from el3dd_core.diffusion.scheduler import SchedulerConfig
+
+# 3DDA's CALVIN bounds for relative-to-gripper xyz (union of scenes A-D, +-0.01 m).
+CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
+
+
+@dataclass
+class PolicyConfig:
+    """Sizes and choices of the policy. Every field is saved in ``config.json`` beside the weights.
+
+    backbone: "clip_rn50" (frozen CLIP ResNet trunk + trainable FPN, stride-8 level) or "cnn"
+        (a small trainable CNN for training from scratch on a laptop).
+    backbone_model / backbone_weights: open_clip name and weights ("openai", a file, or "random").
+    image_size: square input side after the crop (160 = CALVIN's 200 cropped to 20:180).
+    fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
+    position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
+    """
+
+    embedding_dim: int = 192
+    num_heads: int = 8
+    backbone: str = "clip_rn50"
+    backbone_model: str = "RN50"
+    backbone_weights: str = "openai"
+    cnn_width: int = 32
+    image_size: int = 160
+    num_cameras: int = 2
+    text_dim: int = 512
+    text_tokens: int = 16
+    num_vl_attn_layers: int = 2
+    num_proprio_layers: int = 3
+    num_scene_cross_layers: int = 2
+    num_self_attn_layers: int = 4
+    num_branch_layers: int = 2
+    fps_factor: int = 3
+    num_poses: int = 19
+    rotation_dim: int = 6
+    position_bounds: tuple = CALVIN_REL_BOUNDS
+    position_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(beta_schedule="scaled_linear"))
+    rotation_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(beta_schedule="squaredcos_cap_v2"))
+    inference_steps: int = 25
+
+    def __post_init__(self):
+        if isinstance(self.position_scheduler, dict):
+            self.position_scheduler = SchedulerConfig(**self.position_scheduler)
+        if isinstance(self.rotation_scheduler, dict):
+            self.rotation_scheduler = SchedulerConfig(**self.rotation_scheduler)
+        self.position_bounds = tuple(tuple(float(v) for v in b) for b in self.position_bounds)
+        if self.backbone not in ("clip_rn50", "cnn"):
+            raise ValueError(f"backbone must be 'clip_rn50' or 'cnn', got {self.backbone!r}")
+        if self.embedding_dim % self.num_heads:
+            raise ValueError(f"embedding_dim {self.embedding_dim} is not divisible by num_heads {self.num_heads}")
+        if self.embedding_dim % 6:
+            raise ValueError(f"embedding_dim {self.embedding_dim} must be divisible by 6 (3D rotary encoding)")
+        if self.image_size % 8:
+            raise ValueError(f"image_size {self.image_size} must be a multiple of 8 (stride-8 tokens)")
+        if self.num_self_attn_layers < 1 or self.fps_factor < 1:
+            raise ValueError("num_self_attn_layers and fps_factor must be >= 1")
+        lo, hi = self.position_bounds
+        if any(a >= b for a, b in zip(lo, hi)):
+            raise ValueError(f"position_bounds min must be below max, got {self.position_bounds}")
+        if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:
+            raise ValueError("inference_steps must be in 1..num_train_timesteps")
+
+    @property
+    def tokens_per_camera(self) -> int:
+        return (self.image_size // 8) ** 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+        return cls(**d)
+
+    def differences(self, other: "PolicyConfig") -> list[str]:
+        a, b = self.to_dict(), other.to_dict()
+        return [f"{k}: {a[k]!r} != {b[k]!r}" for k in a if a[k] != b[k]]
+
+
+PRESETS = {
+    "3dda-calvin": lambda: PolicyConfig(),
+    "desk-cpu": lambda: PolicyConfig(
+        embedding_dim=96, num_heads=4, backbone="cnn", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
+        num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
+        num_branch_layers=1, fps_factor=4,
+    ),
+}
+
+
+def preset(name: str) -> PolicyConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    return PRESETS[name]()

@@ -1,0 +1,75 @@
+"""The trajectory denoising transformer (3DDA's head), conditioned by AdaLN on step and proprioception."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.policy.layers import Block, RotaryPositionEncoding3D, farthest_point_sampling, sinusoidal_embedding
+
+
+class TrajectoryDenoiser(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        d, h = cfg.embedding_dim, cfg.num_heads
+        self.cfg = cfg
+        self.traj_in = nn.Linear(3 + cfg.rotation_dim, d)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
+        self.proprio_query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.proprio_layers = nn.ModuleList(Block(d, h) for _ in range(cfg.num_proprio_layers))
+        self.proprio_mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
+        self.lang_cross = Block(d, h)
+        self.scene_cross = nn.ModuleList(Block(d, h) for _ in range(cfg.num_scene_cross_layers))
+        self.self_attn = nn.ModuleList(Block(d, h) for _ in range(cfg.num_self_attn_layers))
+        self.self_lang = nn.ModuleList(Block(d, h) for _ in range(cfg.num_self_attn_layers - 1))
+        self.pos_branch = nn.ModuleList(Block(d, h) for _ in range(cfg.num_branch_layers))
+        self.rot_branch = nn.ModuleList(Block(d, h) for _ in range(cfg.num_branch_layers))
+        self.pos_lang, self.rot_lang = Block(d, h), Block(d, h)
+        self.pos_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 3))
+        self.open_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 1))
+        self.rot_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.rotation_dim))
+        self.rotary = RotaryPositionEncoding3D(d)
+
+    def prepare(self, scene, scene_pos, gripper_pos):
+        """Everything that does not change across denoising steps: computed once per prediction."""
+        rot = self.rotary
+        scene_rot = rot(scene_pos)
+        q = self.proprio_query.expand(scene.shape[0], -1, -1)
+        g_rot = rot(gripper_pos[:, None])
+        for layer in self.proprio_layers:
+            q = layer(q, context=scene, x_rot=g_rot, c_rot=scene_rot)
+        proprio = self.proprio_mlp(q[:, 0])
+        n_fps = math.ceil(scene.shape[1] / self.cfg.fps_factor)
+        idx = farthest_point_sampling(scene, n_fps)
+        gather = idx.unsqueeze(-1)
+        fps = torch.gather(scene, 1, gather.expand(-1, -1, scene.shape[-1]))
+        fps_pos = torch.gather(scene_pos, 1, gather.expand(-1, -1, 3))
+        return {"scene": scene, "scene_rot": scene_rot, "proprio": proprio, "fps": fps, "fps_rot": rot(fps_pos)}
+
+    def forward(self, noisy: torch.Tensor, t: torch.Tensor, ctx: dict, lang: torch.Tensor, lang_mask=None):
+        """noisy (B, P, 3 + rot) in normalised units; t (B,). Returns (pos eps, rot eps, open logits)."""
+        b, p, _ = noisy.shape
+        d = self.cfg.embedding_dim
+        signal = self.time_mlp(sinusoidal_embedding(t, d)) + ctx["proprio"]
+        x = self.traj_in(noisy) + sinusoidal_embedding(torch.arange(p, device=noisy.device), d)[None]
+        x_rot = self.rotary(noisy[..., :3])
+        x = self.lang_cross(x, context=lang, signal=signal, context_mask=lang_mask)
+        for layer in self.scene_cross:
+            x = layer(x, context=ctx["scene"], signal=signal, x_rot=x_rot, c_rot=ctx["scene_rot"])
+        feats = torch.cat([x, ctx["fps"]], dim=1)
+        rots = tuple(torch.cat([a, c], dim=1) for a, c in zip(x_rot, ctx["fps_rot"]))
+        for i, layer in enumerate(self.self_attn):
+            feats = layer(feats, signal=signal, x_rot=rots)
+            if i < len(self.self_lang):
+                feats = self.self_lang[i](feats, context=lang, signal=signal, context_mask=lang_mask)
+        pos_f, rot_f = feats, feats
+        for layer in self.pos_branch:
+            pos_f = layer(pos_f, signal=signal, x_rot=rots)
+        for layer in self.rot_branch:
+            rot_f = layer(rot_f, signal=signal, x_rot=rots)
+        pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask)
+        rot_f = self.rot_lang(rot_f[:, :p], context=lang, signal=signal, context_mask=lang_mask)
+        return self.pos_head(pos_f), self.rot_head(rot_f), self.open_head(pos_f)

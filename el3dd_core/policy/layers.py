@@ -1,0 +1,138 @@
+"""Building blocks: 3D rotary position encoding, AdaLN, relative attention, FFN, farthest point sampling."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class RotaryPositionEncoding3D(nn.Module):
+    """3DDA's rotary encoding: dim/3 channels per axis, frequencies exp(-ln(1e4) 2i / (dim/3)).
+
+    Returns (cos, sin), each (B, N, dim), for positions (B, N, 3) normalised to [-1, 1].
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.per_axis = dim // 3
+        i = torch.arange(0, self.per_axis, 2, dtype=torch.float32)
+        self.register_buffer("freq", torch.exp(-math.log(10000.0) * i / self.per_axis), persistent=False)
+
+    def forward(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ang = xyz.unsqueeze(-1) * self.freq  # (B, N, 3, per_axis/2)
+        ang = ang.repeat_interleave(2, dim=-1).flatten(-2)  # (B, N, dim), each frequency on a pair
+        return ang.cos(), ang.sin()
+
+
+def apply_rotary(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate channel pairs (x0, x1) -> (x0 cos - x1 sin, x1 cos + x0 sin)."""
+    x2 = torch.stack([-x[..., 1::2], x[..., 0::2]], dim=-1).flatten(-2)
+    return x * cos + x2 * sin
+
+
+class AdaLN(nn.Module):
+    """FiLM from a conditioning signal: SiLU -> Linear -> (scale, shift); zero-initialised."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.proj = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
+        nn.init.zeros_(self.proj[1].weight)
+        nn.init.zeros_(self.proj[1].bias)
+
+    def forward(self, x: torch.Tensor, signal: torch.Tensor | None) -> torch.Tensor:
+        if signal is None:
+            return x
+        scale, shift = self.proj(signal).unsqueeze(1).chunk(2, dim=-1)
+        return x * (1 + scale) + shift
+
+
+class Attention(nn.Module):
+    """Multi-head attention through scaled_dot_product_attention, rotary applied before the head split."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
+
+    def forward(self, query, key, value, q_rot=None, k_rot=None, key_mask=None):
+        q, k, v = self.q(query), self.k(key), self.v(value)
+        if q_rot is not None:
+            q = apply_rotary(q, *q_rot)
+        if k_rot is not None:
+            k = apply_rotary(k, *k_rot)
+        b, nq, d = q.shape
+        h = self.heads
+        q, k, v = (t.reshape(b, -1, h, d // h).transpose(1, 2) for t in (q, k, v))
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.o(out.transpose(1, 2).reshape(b, nq, d))
+
+
+class AttentionLayer(nn.Module):
+    """Post-LN residual attention with AdaLN on the query (cross- or self-attention)."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.attn = Attention(dim, heads)
+        self.adaln = AdaLN(dim)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None):
+        q = self.adaln(x, signal)
+        ctx = q if context is None else context
+        c_rot = x_rot if context is None else c_rot
+        return self.norm(x + self.attn(q, ctx, ctx, x_rot, c_rot, context_mask))
+
+
+class FeedForwardLayer(nn.Module):
+    def __init__(self, dim: int, hidden: int | None = None):
+        super().__init__()
+        hidden = hidden or dim
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, dim))
+        self.adaln = AdaLN(dim)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x, signal=None):
+        return self.norm(x + self.net(self.adaln(x, signal)))
+
+
+class Block(nn.Module):
+    """Attention + FFN, the unit every stack of the model is made of."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.attn = AttentionLayer(dim, heads)
+        self.ffn = FeedForwardLayer(dim)
+
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None):
+        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask), signal)
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """(...,) -> (..., dim) transformer sinusoidal embedding."""
+    half = dim // 2
+    freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / max(half - 1, 1))
+    ang = t.float().unsqueeze(-1) * freq
+    return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+
+def farthest_point_sampling(features: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (B, k) of ``k`` mutually farthest rows of ``features`` (B, N, C); pure torch (no dgl).
+
+    Deterministic: starts from row 0, as 3DDA's dgl call does.
+    """
+    b, n, _ = features.shape
+    k = min(k, n)
+    idx = torch.zeros(b, k, dtype=torch.long, device=features.device)
+    dist = torch.full((b, n), float("inf"), device=features.device)
+    last = torch.zeros(b, dtype=torch.long, device=features.device)
+    ar = torch.arange(b, device=features.device)
+    for i in range(1, k):
+        d = (features - features[ar, last].unsqueeze(1)).pow(2).sum(-1)
+        dist = torch.minimum(dist, d)
+        last = dist.argmax(-1)
+        idx[:, i] = last
+    return idx

@@ -1,0 +1,157 @@
+"""DiffuserActor: 3D Diffuser Actor in action space (the baseline row of the EL3DD ablation).
+
+Processing (normalising positions relative to the gripper, resizing, token truncation) is in
+``prepare_inputs``; the module itself sees normalised tensors only. Checkpoints are
+``model.safetensors`` + ``config.json`` (``save_pretrained`` / ``from_pretrained``): no pickles.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from el3dd_core.diffusion.losses import dda_loss
+from el3dd_core.diffusion.scheduler import NoiseScheduler
+from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.policy.denoiser import TrajectoryDenoiser
+from el3dd_core.policy.scene_encoder import SceneEncoder
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be loaded into this architecture; the message says why."""
+
+
+class DiffuserActor(nn.Module):
+    def __init__(self, cfg: PolicyConfig, load_backbone_weights: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = SceneEncoder(cfg, load_backbone_weights)
+        self.denoiser = TrajectoryDenoiser(cfg)
+        self.pos_scheduler = NoiseScheduler(cfg.position_scheduler)
+        self.rot_scheduler = NoiseScheduler(cfg.rotation_scheduler)
+        lo, hi = cfg.position_bounds
+        self.register_buffer("pos_lo", torch.tensor(lo), persistent=False)
+        self.register_buffer("pos_hi", torch.tensor(hi), persistent=False)
+
+    # ------------------------------------------------------------ processing
+    def normalize_pos(self, x: torch.Tensor) -> torch.Tensor:
+        return 2 * (x - self.pos_lo) / (self.pos_hi - self.pos_lo) - 1
+
+    def unnormalize_pos(self, x: torch.Tensor) -> torch.Tensor:
+        return (x + 1) / 2 * (self.pos_hi - self.pos_lo) + self.pos_lo
+
+    def prepare_inputs(self, pcd, curr_gripper, text, text_mask=None, rgb=None, features=None) -> dict:
+        """Relative, normalised scene points; images at ``image_size``; at most ``text_tokens`` tokens."""
+        size = self.cfg.image_size
+        grip = curr_gripper[:, 0, :3]
+        if pcd.shape[-1] != size:
+            pcd = F.interpolate(pcd.flatten(0, 1), size=(size, size), mode="nearest").unflatten(0, pcd.shape[:2])
+            if rgb is not None:
+                rgb = F.interpolate(rgb.flatten(0, 1), size=(size, size), mode="bilinear", align_corners=False).unflatten(0, rgb.shape[:2])
+        rel = pcd - grip[:, None, :, None, None]
+        npcd = self.normalize_pos(rel.permute(0, 1, 3, 4, 2)).permute(0, 1, 4, 2, 3)
+        if text.dim() == 2:
+            text = text[:, None]
+            text_mask = None
+        else:
+            text = text[:, : self.cfg.text_tokens]
+            text_mask = None if text_mask is None else text_mask[:, : self.cfg.text_tokens].bool()
+        return {"rgb": rgb, "features": features, "pcd": npcd, "text": text, "text_mask": text_mask,
+                "gripper_pos": self.normalize_pos(torch.zeros_like(grip))}  # the gripper is the origin
+
+    def encode(self, inputs: dict) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
+        scene, pos, lang = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"], inputs["features"])
+        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"]), lang, inputs["text_mask"]
+
+    # ------------------------------------------------------------ training
+    def compute_loss(self, batch: dict, text_key: str, generator: torch.Generator | None = None) -> dict:
+        """3DDA's loss on one batch of ``EpisodeDataset`` samples; ``text_key`` names the embedding."""
+        inputs = self.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch[text_key], batch.get(f"{text_key}_mask"),
+                                     batch.get("rgb"), batch.get("features"))
+        ctx, lang, mask = self.encode(inputs)
+        traj = batch["trajectory"]
+        pos, rot = self.normalize_pos(traj[..., :3]), traj[..., 3:]
+        b = traj.shape[0]
+        t = torch.randint(0, self.pos_scheduler.cfg.num_train_timesteps, (b,), generator=generator)
+        eps_pos = torch.randn(pos.shape, generator=generator)
+        eps_rot = torch.randn(rot.shape, generator=generator)
+        noisy = torch.cat([self.pos_scheduler.add_noise(pos, eps_pos, t), self.rot_scheduler.add_noise(rot, eps_rot, t)], -1)
+        pred_pos, pred_rot, open_logits = self.denoiser(noisy, t, ctx, lang, mask)
+        return dda_loss(pred_pos, eps_pos, pred_rot, eps_rot, open_logits, batch["trajectory_open"])
+
+    # ------------------------------------------------------------ inference
+    @torch.inference_mode()
+    def sample(self, inputs: dict, generator: torch.Generator | None = None, steps: int | None = None) -> dict:
+        """Denoise from Gaussian noise; returns relative xyz (metres), 6D rotation, open probability.
+
+        The scene encoder and everything fixed across steps (scene rotary terms, proprio, FPS) run
+        once; each step runs the denoiser only.
+        """
+        ctx, lang, mask = self.encode(inputs)
+        b = inputs["pcd"].shape[0]
+        p, r = self.cfg.num_poses, self.cfg.rotation_dim
+        steps = steps or self.cfg.inference_steps
+        self.pos_scheduler.set_timesteps(steps)
+        self.rot_scheduler.set_timesteps(steps)
+        x = torch.randn((b, p, 3 + r), generator=generator)
+        open_logits = None
+        for t in self.pos_scheduler.timesteps:
+            tt = torch.full((b,), int(t), dtype=torch.long)
+            eps_pos, eps_rot, open_logits = self.denoiser(x, tt, ctx, lang, mask)
+            x = torch.cat([self.pos_scheduler.step(eps_pos, int(t), x[..., :3], generator),
+                           self.rot_scheduler.step(eps_rot, int(t), x[..., 3:], generator)], -1)
+        return {"xyz": self.unnormalize_pos(x[..., :3]), "rotation_6d": x[..., 3:], "open": torch.sigmoid(open_logits)[..., 0]}
+
+    # ------------------------------------------------------------ checkpoints
+    def save_pretrained(self, path: str | Path) -> None:
+        from safetensors.torch import save_file
+
+        from el3dd_core.io import atomic_path
+
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        with atomic_path(path / "model.safetensors", ".safetensors") as tmp:
+            save_file(state, str(tmp), metadata={"format": "pt", "el3dd": "DiffuserActor"})
+        with atomic_path(path / "config.json") as tmp:
+            tmp.write_text(json.dumps({"architecture": "DiffuserActor", **self.cfg.to_dict()}, indent=2) + "\n")
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, expect: PolicyConfig | None = None) -> "DiffuserActor":
+        """Load weights and config; safetensors only, so loading never executes code from the file."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        path = Path(path)
+        cfg_path, weights = path / "config.json", path / "model.safetensors"
+        if not cfg_path.exists() or not weights.exists():
+            raise CheckpointError(f"{path}: not an el3dd checkpoint (needs config.json and model.safetensors)")
+        try:
+            raw = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError as e:
+            raise CheckpointError(f"{cfg_path}: not valid JSON ({e.msg})") from None
+        if raw.pop("architecture", None) != "DiffuserActor":
+            raise CheckpointError(f"{cfg_path}: not a DiffuserActor checkpoint")
+        try:
+            cfg = PolicyConfig.from_dict(raw)
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"{cfg_path}: {e}") from None
+        if expect is not None and cfg.differences(expect):
+            raise CheckpointError(f"{path}: config differs from the expected one: {'; '.join(cfg.differences(expect))}")
+        model = cls(cfg, load_backbone_weights=False)
+        try:
+            state = load_file(str(weights))
+        except (SafetensorError, OSError) as e:
+            raise CheckpointError(f"{weights}: cannot be read ({e})") from None
+        own = model.state_dict()
+        missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        wrong = [k for k in own if k in state and own[k].shape != state[k].shape]
+        if missing or unexpected or wrong:
+            raise CheckpointError(f"{weights}: does not fit the architecture in config.json (missing {missing[:3]}, "
+                                  f"unexpected {unexpected[:3]}, wrong shapes {wrong[:3]})")
+        model.load_state_dict(state, strict=True)
+        return model.eval()

@@ -1,0 +1,91 @@
+"""Scene encoder: images -> stride-8 feature tokens lifted to 3D, plus projected language tokens.
+
+CLIP ResNet backbone: frozen trunk, trainable FPN whose stride-8 output (res3, fed top-down by
+res4 and res5) gives the tokens. The CNN backbone is a small trainable stride-8 network. Each
+token's position is the camera's world point cloud bilinearly downsampled to the token grid.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.policy.layers import Block, RotaryPositionEncoding3D
+
+
+class StrideEightFPN(nn.Module):
+    """FPN top-down path over res3..res5; returns the stride-8 level (the only one 3DDA uses)."""
+
+    def __init__(self, channels: dict[str, int], dim: int):
+        super().__init__()
+        self.lateral = nn.ModuleDict({k: nn.Conv2d(channels[k], dim, 1) for k in ("res3", "res4", "res5")})
+        self.out = nn.Conv2d(dim, dim, 3, padding=1)
+
+    def forward(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
+        x = self.lateral["res5"](feats["res5"])
+        for level in ("res4", "res3"):
+            lat = self.lateral[level](feats[level])
+            x = lat + F.interpolate(x, size=lat.shape[-2:], mode="nearest")
+        return self.out(x)
+
+
+class SmallCNN(nn.Module):
+    def __init__(self, width: int, dim: int):
+        super().__init__()
+        layers, c = [], 3
+        for out, stride in ((width, 2), (width, 1), (2 * width, 2), (2 * width, 1), (4 * width, 2)):
+            layers += [nn.Conv2d(c, out, 3, stride, 1), nn.GroupNorm(8, out), nn.ReLU()]
+            c = out
+        layers.append(nn.Conv2d(c, dim, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return self.net(rgb * 2 - 1)
+
+
+class SceneEncoder(nn.Module):
+    def __init__(self, cfg: PolicyConfig, load_backbone_weights: bool = True):
+        super().__init__()
+        d = cfg.embedding_dim
+        self.cfg = cfg
+        if cfg.backbone == "clip_rn50":
+            from el3dd_core.encoders.image import ClipResNetTrunk
+
+            weights = cfg.backbone_weights if load_backbone_weights and cfg.backbone_weights != "random" else None
+            self.trunk = ClipResNetTrunk(cfg.backbone_model, weights)
+            self.fpn = StrideEightFPN(self.trunk.channels, d)
+        else:
+            self.cnn = SmallCNN(cfg.cnn_width, d)
+        self.text_proj = nn.Linear(cfg.text_dim, d)
+        self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads) for _ in range(cfg.num_vl_attn_layers))
+        self.rotary = RotaryPositionEncoding3D(d)
+
+    def image_features(self, rgb: torch.Tensor | None, features: dict | None) -> torch.Tensor:
+        """(B*ncam, D, h, w) from images (B*ncam, 3, H, W) or cached trunk features."""
+        if self.cfg.backbone == "clip_rn50":
+            feats = features if features is not None else self.trunk(rgb, ("res3", "res4", "res5"))
+            return self.fpn(feats)
+        if rgb is None:
+            raise ValueError("the cnn backbone trains from pixels: cached features cannot be used")
+        return self.cnn(rgb)
+
+    def forward(self, rgb, pcd, text, text_mask=None, features=None):
+        """rgb/pcd (B, ncam, 3, H, W) (pcd normalised to [-1, 1]); text (B, L, text_dim).
+
+        Returns scene tokens (B, N, D), their positions (B, N, 3), language tokens (B, L, D).
+        """
+        b, ncam = pcd.shape[:2]
+        flat = None if rgb is None else rgb.flatten(0, 1)
+        if features is not None:
+            features = {k: v.flatten(0, 1) for k, v in features.items()}
+        f = self.image_features(flat, features)
+        h, w = f.shape[-2:]
+        pos = F.interpolate(pcd.flatten(0, 1), size=(h, w), mode="bilinear", align_corners=False)
+        tokens = f.reshape(b, ncam, -1, h * w).permute(0, 1, 3, 2).reshape(b, ncam * h * w, -1)
+        pos = pos.reshape(b, ncam, 3, h * w).permute(0, 1, 3, 2).reshape(b, ncam * h * w, 3)
+        lang = self.text_proj(text)
+        for layer in self.vl_layers:
+            tokens = layer(tokens, context=lang, context_mask=text_mask)
+        return tokens, pos, lang

@@ -1,0 +1,116 @@
+import json
+
+import pytest
+import torch
+
+from el3dd_core.policy.configuration import PolicyConfig, preset
+from el3dd_core.policy.layers import farthest_point_sampling
+from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
+
+
+def _tiny(**kw) -> PolicyConfig:
+    base = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_dim=16, text_tokens=4,
+                num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
+                num_branch_layers=1, fps_factor=4)
+    base.update(kw)
+    return PolicyConfig(**base)
+
+
+def _batch(b=2, size=32, seed=0, shift=0.0):
+    g = torch.Generator().manual_seed(seed)
+    pcd = torch.rand(b, 2, 3, size, size, generator=g) * 0.4 + torch.tensor([0.0, -0.1, 0.45]).view(1, 1, 3, 1, 1)
+    grip = torch.cat([torch.tensor([[0.1, -0.1, 0.6]]).expand(b, 3), torch.zeros(b, 7)], -1)[:, None]
+    traj = torch.randn(b, 19, 9, generator=g) * 0.05
+    return {"rgb": torch.rand(b, 2, 3, size, size, generator=g), "pcd": pcd + shift,
+            "curr_gripper": grip + torch.cat([torch.full((3,), shift), torch.zeros(7)]),
+            "text": torch.randn(b, 6, 16, generator=g), "text_mask": torch.ones(b, 6, dtype=torch.bool),
+            "trajectory": traj, "trajectory_open": (torch.rand(b, 19, 1, generator=g) > 0.5).float()}
+
+
+def _predict(model, batch, seed=0):
+    inp = model.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
+    return model.sample(inp, torch.Generator().manual_seed(seed))
+
+
+def test_shapes_and_loss():
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny())
+    out = m.compute_loss(_batch(), "text", torch.Generator().manual_seed(0))
+    assert set(out) == {"loss", "pos", "rot", "open"} and torch.isfinite(out["loss"])
+    pred = _predict(m.eval(), _batch())
+    assert pred["xyz"].shape == (2, 19, 3) and pred["rotation_6d"].shape == (2, 19, 6) and pred["open"].shape == (2, 19)
+
+
+def test_translating_scene_and_gripper_leaves_prediction_unchanged():
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny()).eval()
+    a = _predict(m, _batch(shift=0.0))
+    b = _predict(m, _batch(shift=0.25))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-4, rtol=1e-4)
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny()).eval()
+    m.save_pretrained(tmp_path / "ckpt")
+    assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["architecture"] == "DiffuserActor"
+    m2 = DiffuserActor.from_pretrained(tmp_path / "ckpt")
+    a, b = _predict(m, _batch()), _predict(m2, _batch())
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0)
+
+
+def test_loading_checks_compatibility(tmp_path):
+    m = DiffuserActor(_tiny())
+    m.save_pretrained(tmp_path / "a")
+    with pytest.raises(CheckpointError, match="embedding_dim"):
+        DiffuserActor.from_pretrained(tmp_path / "a", expect=_tiny(embedding_dim=48))
+    DiffuserActor(_tiny(embedding_dim=48)).save_pretrained(tmp_path / "b")
+    (tmp_path / "a" / "model.safetensors").write_bytes((tmp_path / "b" / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="does not fit"):
+        DiffuserActor.from_pretrained(tmp_path / "a")
+    (tmp_path / "a" / "model.safetensors").write_bytes(b"\x80\x04 not a safetensors file")
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        DiffuserActor.from_pretrained(tmp_path / "a")
+    with pytest.raises(CheckpointError, match="not an el3dd checkpoint"):
+        DiffuserActor.from_pretrained(tmp_path / "nothing")
+
+
+def test_tiny_batch_is_overfit():
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(embedding_dim=96))
+    batch = _batch(b=2)
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    first = None
+    for step in range(300):
+        loss = m.compute_loss(batch, "text", g)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first if first is not None else loss.item()
+    with torch.no_grad():
+        final = sum(m.compute_loss(batch, "text", torch.Generator().manual_seed(s))["loss"].item() for s in range(5)) / 5
+    assert final < 0.5 * first, (first, final)  # measured: 34.8 -> 13.4
+
+
+def test_clip_backbone_with_random_tiny_resnet(tiny_rn_name):
+    m = DiffuserActor(_tiny(backbone="clip_rn50", backbone_model=tiny_rn_name, backbone_weights="random"))
+    assert not any(p.requires_grad for p in m.encoder.trunk.parameters())
+    assert torch.isfinite(m.compute_loss(_batch(), "text")["loss"])
+
+
+def test_presets_and_bad_config():
+    assert preset("3dda-calvin").embedding_dim == 192 and preset("3dda-calvin").tokens_per_camera == 400
+    assert preset("desk-cpu").backbone == "cnn"
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset("huge")
+    with pytest.raises(ValueError, match="divisible"):
+        PolicyConfig(embedding_dim=100, num_heads=8)
+
+
+def test_farthest_point_sampling_spreads_out():
+    x = torch.tensor([[[0.0, 0], [0.01, 0], [1, 0], [1.01, 0], [0, 1], [0.5, 0.5]]])
+    idx = farthest_point_sampling(x, 3)[0].tolist()
+    assert idx[0] == 0 and set(idx) & {2, 3} and 4 in idx
