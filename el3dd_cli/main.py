@@ -15,6 +15,24 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 console = Console(stderr=True)
 
 
+def progress_bar() -> Progress:
+    return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+
+
+def run_stage(progress: Progress, work, errors: tuple, kept: str, out: Path):
+    """Run ``work()``; bad input -> one-line error; Ctrl-C -> say what is kept and how to resume."""
+    try:
+        return work()
+    except errors as e:
+        progress.stop()
+        fail(str(e))
+    except KeyboardInterrupt:
+        progress.stop()
+        console.print(f"interrupted: finished {kept} are kept; run the same command again to resume ({out})")
+        raise typer.Exit(code=130)
+
+
 @app.callback()
 def _root() -> None:
     """el3dd: language-conditioned 3D diffusion policies on CALVIN and the built-in desk."""
@@ -45,9 +63,7 @@ def collect(
         check_out_dir(out, cfg)
     except CollectError as e:
         fail(str(e))
-    columns = [TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=console, transient=False) as progress:
+    with progress_bar() as progress:
         bar = progress.add_task("collect", total=episodes, info="")
         stats = {"frames": 0, "ok": 0, "tried": 0}
 
@@ -57,15 +73,8 @@ def collect(
             stats["tried"] += min(len(meta["annotations"]) + 1, len(meta["chain"]))
             progress.update(bar, advance=1, info=f"{stats['frames']} frames, {stats['ok']}/{stats['tried']} subtasks ok")
 
-        try:
-            summary = run_collect(out, cfg, workers=workers, on_episode=on_episode)
-        except CollectError as e:
-            progress.stop()
-            fail(str(e))
-        except KeyboardInterrupt:
-            progress.stop()
-            console.print(f"interrupted: finished episodes are kept; run the same command again to resume ({out})")
-            raise typer.Exit(code=130)
+        summary = run_stage(progress, lambda: run_collect(out, cfg, workers=workers, on_episode=on_episode),
+                            (CollectError,), "episodes", out)
     console.print(
         f"collected {summary['episodes']} episodes, {summary['frames']} frames, "
         f"{summary['successful_subtasks']}/{summary['subtasks']} subtasks annotated -> {out}"
@@ -116,9 +125,7 @@ def preprocess(
             trunk = ClipResNetTrunk(feature_cache, None if feature_weights == "random" else feature_weights)
     except (DataError, EncoderError) as e:
         fail(str(e))
-    columns = [TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=console) as progress:
+    with progress_bar() as progress:
         bar = progress.add_task("preprocess", total=total, info="")
         counts = {"frames": 0, "bad": 0}
 
@@ -127,20 +134,14 @@ def preprocess(
             counts["bad"] += "bad" in s
             progress.update(bar, advance=1, info=f"{counts['frames']} frames, {counts['bad']} bad")
 
-        try:
-            meta = run_preprocess(src, out, cfg, workers=workers, on_segment=on_segment, text_encoders=tuple(encoders))
-        except DataError as e:
-            progress.stop()
-            fail(str(e))
-        except KeyboardInterrupt:
-            progress.stop()
-            console.print(f"interrupted: finished segments are kept; run the same command again to resume ({out})")
-            raise typer.Exit(code=130)
+        meta = run_stage(progress, lambda: run_preprocess(src, out, cfg, workers=workers, on_segment=on_segment,
+                                                          text_encoders=tuple(encoders)), (DataError,), "segments", out)
         if trunk is not None:
             from el3dd_core.data.feature_cache import write_feature_cache
 
             cache_bar = progress.add_task("features", total=meta["segments"], info=trunk.backbone_id)
-            write_feature_cache(out, trunk, on_file=lambda _: progress.update(cache_bar, advance=1))
+            run_stage(progress, lambda: write_feature_cache(out, trunk, on_file=lambda _: progress.update(cache_bar, advance=1)),
+                      (DataError,), "feature files", out)
     for b in meta["bad_segments"]:
         console.print(f"skipped: {b['problem']}", highlight=False, soft_wrap=True)
     console.print(f"preprocessed {meta['segments']} segments, {meta['frames']} frames -> {out}"
