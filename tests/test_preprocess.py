@@ -189,3 +189,12 @@ def test_feature_cache(processed, tiny_rn_name):
         DatasetConfig(feature_cache=trunk.backbone_id, augment="rescale")
     with pytest.raises(DataError, match="no cached features"):
         EpisodeDataset(dst, DatasetConfig(feature_cache="clip-RN50-openai"))
+
+
+def test_workers_give_the_same_files(processed, tmp_path):
+    src, dst, meta = processed
+    out = preprocess(src, tmp_path / "w2", PreprocessConfig(), workers=2)
+    assert out["files"] == meta["files"]
+    with h5py.File(dst / meta["files"][0], "r") as a, h5py.File(tmp_path / "w2" / meta["files"][0], "r") as b:
+        np.testing.assert_array_equal(a["targets/trajectory"][:], b["targets/trajectory"][:])
+        np.testing.assert_array_equal(a["rgb_gripper"][:], b["rgb_gripper"][:])
