@@ -17,7 +17,8 @@ console = Console(stderr=True)
 
 def progress_bar() -> Progress:
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+                    transient=True)  # the summary line replaces the bars; an error is its own single line
 
 
 def run_stage(progress: Progress, work, errors: tuple, kept: str, out: Path):
@@ -146,6 +147,57 @@ def preprocess(
         console.print(f"skipped: {b['problem']}", highlight=False, soft_wrap=True)
     console.print(f"preprocessed {meta['segments']} segments, {meta['frames']} frames -> {out}"
                   + (f" ({len(meta['bad_segments'])} bad skipped)" if meta["bad_segments"] else ""))
+
+
+@app.command("train-ldm")
+def train_ldm(
+    data: Path = typer.Argument(..., help="A preprocessed dataset (el3dd preprocess output)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, final policy, logs."),
+    diffusion: str = typer.Option("action", "--diffusion", help="'action' (3DDA). Latent diffusion is not built yet."),
+    components: str = typer.Option("none", "--components", help="'none'. The lseg/sbert components are not built yet."),
+    preset_name: str = typer.Option("desk-cpu", "--preset", help="Policy size preset: desk-cpu or 3dda-calvin."),
+    steps: int = typer.Option(1000, "--steps"),
+    batch_size: int = typer.Option(8, "--batch-size", help="Global batch (split over torchrun processes)."),
+    lr: float = typer.Option(3e-4, "--lr"),
+    ema: float = typer.Option(0.0, "--ema", help="EMA decay of the weights; 0 disables."),
+    checkpoint_every: int = typer.Option(250, "--checkpoint-every"),
+    val_every: int = typer.Option(250, "--val-every"),
+    seed: int = typer.Option(0, "--seed"),
+    text_embedding: str = typer.Option(None, "--text-embedding", help="Embedding name in the dataset (default: the first)."),
+    backbone_weights: str = typer.Option(None, "--backbone-weights", help="CLIP trunk weights: openai, a file, or random."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
+) -> None:
+    """Train the 3D Diffuser Actor baseline (action-space diffusion); launch with torchrun for data parallel."""
+    from el3dd_core.data.calvin_split import DataError
+    from el3dd_core.encoders.text import EncoderError
+    from el3dd_core.policy.configuration import preset
+    from el3dd_core.training.train_policy import TrainConfig, train
+
+    if diffusion != "action":
+        fail(f"--diffusion {diffusion!r}: only 'action' exists so far (latent diffusion is not built yet)")
+    if components != "none":
+        fail(f"--components {components!r}: only 'none' exists so far (lseg and sbert are not built yet)")
+    try:
+        cfg = TrainConfig(preset=preset_name, steps=steps, batch_size=batch_size, lr=lr, ema_decay=ema,
+                          checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding)
+        pcfg = preset(preset_name)
+        if backbone_weights is not None:
+            pcfg.backbone_weights = backbone_weights
+    except ValueError as e:
+        fail(str(e))
+    with progress_bar() as progress:
+        bar = progress.add_task("train", total=steps, info="")
+
+        def on_step(step: int, log: dict) -> None:
+            info = f"loss {log['loss']:.4f}"
+            if "val_pos_mm" in log:
+                info += f" | val {log['val_pos_mm']:.1f} mm {log['val_rot_deg']:.1f} deg grip {log['val_gripper_acc']:.2f}"
+            progress.update(bar, completed=step, info=info)
+
+        result = run_stage(progress, lambda: train(data, out, cfg, resume=resume, on_step=on_step, policy_config=pcfg),
+                           (DataError, EncoderError, ValueError), "checkpoints", out)
+    last = result["history"][-1] if result["history"] else {}
+    console.print(f"trained {result['step']} steps -> {out / 'final'}" + (f" (val {last})" if last else ""), soft_wrap=True)
 
 
 def main() -> None:  # pragma: no cover - console entry point

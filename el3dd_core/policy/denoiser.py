@@ -19,7 +19,7 @@ class TrajectoryDenoiser(nn.Module):
         self.traj_in = nn.Linear(3 + cfg.rotation_dim, d)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
         self.proprio_query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
-        self.proprio_layers = nn.ModuleList(Block(d, h) for _ in range(cfg.num_proprio_layers))
+        self.proprio_layers = nn.ModuleList(Block(d, h, conditioned=False) for _ in range(cfg.num_proprio_layers))
         self.proprio_mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
         self.lang_cross = Block(d, h)
         self.scene_cross = nn.ModuleList(Block(d, h) for _ in range(cfg.num_scene_cross_layers))

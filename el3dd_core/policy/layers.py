@@ -55,7 +55,9 @@ class Attention(nn.Module):
     def __init__(self, dim: int, heads: int):
         super().__init__()
         self.heads = heads
-        self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
+        # No key bias: softmax is invariant to it, so its gradient is pure rounding noise.
+        self.q, self.v, self.o = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim, bias=False)
 
     def forward(self, query, key, value, q_rot=None, k_rot=None, key_mask=None):
         q, k, v = self.q(query), self.k(key), self.v(value)
@@ -72,40 +74,45 @@ class Attention(nn.Module):
 
 
 class AttentionLayer(nn.Module):
-    """Post-LN residual attention with AdaLN on the query (cross- or self-attention)."""
+    """Post-LN residual attention with AdaLN on the query (cross- or self-attention).
 
-    def __init__(self, dim: int, heads: int):
+    ``conditioned=False`` for layers that never see a conditioning signal (the scene encoder's):
+    they carry no AdaLN parameters, so every parameter gets a gradient (DDP requires it).
+    """
+
+    def __init__(self, dim: int, heads: int, conditioned: bool = True):
         super().__init__()
         self.attn = Attention(dim, heads)
-        self.adaln = AdaLN(dim)
+        self.adaln = AdaLN(dim) if conditioned else None
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None):
-        q = self.adaln(x, signal)
+        q = x if self.adaln is None else self.adaln(x, signal)
         ctx = q if context is None else context
         c_rot = x_rot if context is None else c_rot
         return self.norm(x + self.attn(q, ctx, ctx, x_rot, c_rot, context_mask))
 
 
 class FeedForwardLayer(nn.Module):
-    def __init__(self, dim: int, hidden: int | None = None):
+    def __init__(self, dim: int, hidden: int | None = None, conditioned: bool = True):
         super().__init__()
         hidden = hidden or dim
         self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, dim))
-        self.adaln = AdaLN(dim)
+        self.adaln = AdaLN(dim) if conditioned else None
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x, signal=None):
-        return self.norm(x + self.net(self.adaln(x, signal)))
+        h = x if self.adaln is None else self.adaln(x, signal)
+        return self.norm(x + self.net(h))
 
 
 class Block(nn.Module):
     """Attention + FFN, the unit every stack of the model is made of."""
 
-    def __init__(self, dim: int, heads: int):
+    def __init__(self, dim: int, heads: int, conditioned: bool = True):
         super().__init__()
-        self.attn = AttentionLayer(dim, heads)
-        self.ffn = FeedForwardLayer(dim)
+        self.attn = AttentionLayer(dim, heads, conditioned)
+        self.ffn = FeedForwardLayer(dim, conditioned=conditioned)
 
     def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None):
         return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask), signal)

@@ -68,17 +68,27 @@ class DiffuserActor(nn.Module):
         return self.denoiser.prepare(scene, pos, inputs["gripper_pos"]), lang, inputs["text_mask"]
 
     # ------------------------------------------------------------ training
-    def compute_loss(self, batch: dict, text_key: str, generator: torch.Generator | None = None) -> dict:
+    def forward(self, batch: dict, text_key: str, noise: tuple | None = None) -> dict:
+        """The training loss (so that DistributedDataParallel sees a forward call)."""
+        return self.compute_loss(batch, text_key, noise=noise)
+
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> tuple:
+        """(t, eps_pos, eps_rot) for a batch: drawn outside the loss so that a data-parallel run can
+        draw the global batch's noise once and give each rank its slice."""
+        t = torch.randint(0, self.pos_scheduler.cfg.num_train_timesteps, (batch_size,), generator=generator)
+        eps_pos = torch.randn((batch_size, self.cfg.num_poses, 3), generator=generator)
+        eps_rot = torch.randn((batch_size, self.cfg.num_poses, self.cfg.rotation_dim), generator=generator)
+        return t, eps_pos, eps_rot
+
+    def compute_loss(self, batch: dict, text_key: str, generator: torch.Generator | None = None,
+                     noise: tuple | None = None) -> dict:
         """3DDA's loss on one batch of ``EpisodeDataset`` samples; ``text_key`` names the embedding."""
         inputs = self.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch[text_key], batch.get(f"{text_key}_mask"),
                                      batch.get("rgb"), batch.get("features"))
         ctx, lang, mask = self.encode(inputs)
         traj = batch["trajectory"]
         pos, rot = self.normalize_pos(traj[..., :3]), traj[..., 3:]
-        b = traj.shape[0]
-        t = torch.randint(0, self.pos_scheduler.cfg.num_train_timesteps, (b,), generator=generator)
-        eps_pos = torch.randn(pos.shape, generator=generator)
-        eps_rot = torch.randn(rot.shape, generator=generator)
+        t, eps_pos, eps_rot = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
         noisy = torch.cat([self.pos_scheduler.add_noise(pos, eps_pos, t), self.rot_scheduler.add_noise(rot, eps_rot, t)], -1)
         pred_pos, pred_rot, open_logits = self.denoiser(noisy, t, ctx, lang, mask)
         return dda_loss(pred_pos, eps_pos, pred_rot, eps_rot, open_logits, batch["trajectory_open"])

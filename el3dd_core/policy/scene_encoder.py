@@ -36,7 +36,7 @@ class SmallCNN(nn.Module):
         super().__init__()
         layers, c = [], 3
         for out, stride in ((width, 2), (width, 1), (2 * width, 2), (2 * width, 1), (4 * width, 2)):
-            layers += [nn.Conv2d(c, out, 3, stride, 1), nn.GroupNorm(8, out), nn.ReLU()]
+            layers += [nn.Conv2d(c, out, 3, stride, 1, bias=False), nn.GroupNorm(8, out), nn.ReLU()]  # the norm cancels a bias
             c = out
         layers.append(nn.Conv2d(c, dim, 1))
         self.net = nn.Sequential(*layers)
@@ -59,7 +59,7 @@ class SceneEncoder(nn.Module):
         else:
             self.cnn = SmallCNN(cfg.cnn_width, d)
         self.text_proj = nn.Linear(cfg.text_dim, d)
-        self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads) for _ in range(cfg.num_vl_attn_layers))
+        self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads, conditioned=False) for _ in range(cfg.num_vl_attn_layers))
         self.rotary = RotaryPositionEncoding3D(d)
 
     def image_features(self, rgb: torch.Tensor | None, features: dict | None) -> torch.Tensor:

@@ -1,0 +1,1 @@
+"""Training loops (policy; torch.distributed data parallel under torchrun)."""

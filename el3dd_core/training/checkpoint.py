@@ -1,0 +1,72 @@
+"""Training checkpoints: model + optimizer (+ EMA) as safetensors, trainer state as JSON. No pickles.
+
+A checkpoint folder ``RUN/checkpoints/step_%08d/`` is written under a temporary name and renamed,
+and ``RUN/checkpoints/latest`` (a text file) names the newest complete one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer, names: dict[int, str]) -> tuple[dict, dict]:
+    tensors, scalars = {}, {}
+    state = opt.state_dict()
+    for pid, st in state["state"].items():
+        name = names[pid]
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"{name}::{k}"] = v.detach().contiguous().clone()
+            else:
+                scalars[f"{name}::{k}"] = v
+    return tensors, {"scalars": scalars, "param_groups": state["param_groups"]}
+
+
+def save_checkpoint(run: Path, step: int, model: torch.nn.Module, opt: torch.optim.Optimizer,
+                    ema: dict[str, torch.Tensor] | None, trainer_state: dict) -> Path:
+    ckdir = run / "checkpoints"
+    ckdir.mkdir(parents=True, exist_ok=True)
+    final = ckdir / f"step_{step:08d}"
+    tmp = ckdir / f".step_{step:08d}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    model.save_pretrained(tmp)
+    names = {i: n for i, (n, _) in enumerate((n, p) for n, p in model.named_parameters() if p.requires_grad)}
+    tensors, meta = _optimizer_tensors(opt, names)
+    save_file(tensors, str(tmp / "optimizer.safetensors"))
+    if ema is not None:
+        save_file({k: v.contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+    (tmp / "trainer_state.json").write_text(json.dumps({**trainer_state, "optimizer": meta, "step": step}, indent=2))
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    latest = ckdir / "latest"
+    latest_tmp = ckdir / ".latest.tmp"
+    latest_tmp.write_text(final.name + "\n")
+    os.replace(latest_tmp, latest)
+    return final
+
+
+def latest_checkpoint(run: Path) -> Path | None:
+    f = run / "checkpoints" / "latest"
+    if not f.exists():
+        return None
+    path = run / "checkpoints" / f.read_text().strip()
+    return path if path.exists() else None
+
+
+def load_optimizer(opt: torch.optim.Optimizer, model: torch.nn.Module, ckpt: Path) -> None:
+    meta = json.loads((ckpt / "trainer_state.json").read_text())["optimizer"]
+    tensors = load_file(str(ckpt / "optimizer.safetensors"))
+    trainable = [n for n, p in model.named_parameters() if p.requires_grad]
+    state = {}
+    for i, name in enumerate(trainable):
+        st = {k.split("::", 1)[1]: v for k, v in tensors.items() if k.split("::", 1)[0] == name}
+        st.update({k.split("::", 1)[1]: v for k, v in meta["scalars"].items() if k.split("::", 1)[0] == name})
+        if st:
+            state[i] = st
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})

@@ -1,0 +1,206 @@
+"""Training the action-space policy (3DDA, the baseline of the EL3DD ablation).
+
+Determinism and resumption: the batch of step ``k`` (sample indices, diffusion steps and noise)
+is drawn from a generator seeded by ``(seed, k)`` alone, so a run resumed from the checkpoint of
+step ``k`` continues bit-exactly. Under torchrun each rank builds its slice of the same global
+batch, DistributedDataParallel averages the gradients, and rank 0 writes the checkpoints, so W
+processes give the weights of one process with the same global batch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from el3dd_core.data.calvin_split import DataError
+from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
+from el3dd_core.io import write_json
+from el3dd_core.policy.configuration import PolicyConfig, preset
+from el3dd_core.policy.modeling import DiffuserActor
+from el3dd_core.training.checkpoint import latest_checkpoint, load_optimizer, save_checkpoint
+
+
+@dataclass
+class TrainConfig:
+    """lr/weight_decay: AdamW with a constant learning rate, as the reference.
+    ema_decay: 0 disables the exponential moving average of the weights.
+    val_every / checkpoint_every: in steps; 0 disables.
+    text_embedding: an embedding name of the dataset (``meta.json["embeddings"]``); None = the first.
+    """
+
+    preset: str = "desk-cpu"
+    steps: int = 1000
+    batch_size: int = 8
+    lr: float = 3e-4
+    weight_decay: float = 5e-3
+    ema_decay: float = 0.0
+    checkpoint_every: int = 250
+    val_every: int = 250
+    val_fraction: float = 0.1
+    val_samples: int = 16
+    seed: int = 0
+    text_embedding: str | None = None
+    augment: str = "none"
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError("steps and batch_size must be >= 1")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError("ema_decay must be in [0, 1)")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError("val_fraction must be in [0, 1)")
+        preset(self.preset)  # validates the name
+
+
+def split_files(files: list[str], val_fraction: float) -> tuple[list[str], list[str]]:
+    """Held-out episodes: every k-th file (deterministic, whole episodes never straddle the split)."""
+    if val_fraction <= 0 or len(files) < 2:
+        return list(files), []
+    k = min(max(2, int(round(1 / val_fraction))), len(files))  # at least one held-out episode
+    val = [f for i, f in enumerate(sorted(files)) if i % k == k - 1]
+    return [f for f in files if f not in val], val
+
+
+def _dist() -> tuple[int, int]:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        import torch.distributed as dist
+
+        if not dist.is_initialized():
+            dist.init_process_group("gloo" if not torch.cuda.is_available() else "nccl")
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _collate(ds: EpisodeDataset, idx) -> dict:
+    return torch.utils.data.default_collate([ds[int(i)] for i in idx])
+
+
+@torch.no_grad()
+def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, seed: int) -> dict:
+    """Denoised-trajectory errors on held-out samples: position (mm), rotation (deg), gripper accuracy."""
+    if len(ds) == 0:
+        return {}
+    idx = np.random.default_rng(seed).permutation(len(ds))[:n]
+    batch = _collate(ds, idx)
+    model.eval()
+    inputs = model.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch[text_key], batch.get(f"{text_key}_mask"),
+                                  batch.get("rgb"), batch.get("features"))
+    pred = model.sample(inputs, torch.Generator().manual_seed(seed))
+    model.train()
+    pos_mm = (pred["xyz"] - batch["trajectory"][..., :3]).norm(dim=-1).mean().item() * 1000
+    rot = rotation_angle_deg(sixd_to_matrix(pred["rotation_6d"].double()).numpy(),
+                             sixd_to_matrix(batch["trajectory"][..., 3:].double()).numpy()).mean()
+    acc = ((pred["open"] > 0.5).float() == batch["trajectory_open"][..., 0]).float().mean().item()
+    return {"val_pos_mm": round(pos_mm, 2), "val_rot_deg": round(float(rot), 2), "val_gripper_acc": round(acc, 4)}
+
+
+def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = False,
+          on_step: Callable[[int, dict], None] | None = None, policy_config: PolicyConfig | None = None) -> dict:
+    data, run = Path(data), Path(run)
+    rank, world = _dist()
+    if cfg.batch_size % world:
+        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
+    meta_path = data / "meta.json"
+    if not meta_path.exists():
+        raise DataError(f"{data}: not a preprocessed el3dd dataset (no meta.json); run el3dd preprocess first")
+    meta = json.loads(meta_path.read_text())
+    names = meta.get("embeddings", [])
+    text = cfg.text_embedding or (names[0] if names else None)
+    if text is None or text not in names:
+        raise DataError(f"{data}: no instruction embedding {text!r} (have: {', '.join(names) or 'none'}); "
+                        f"preprocess with --text-encoders")
+    text_key = f"text_{text}"
+    train_files, val_files = split_files(meta["files"], cfg.val_fraction)
+    dcfg = DatasetConfig(embeddings=(text,), augment=cfg.augment)
+    train_ds = EpisodeDataset(data, dcfg, files=train_files, seed=cfg.seed)
+    val_ds = EpisodeDataset(data, DatasetConfig(embeddings=(text,)), files=val_files)
+    if len(train_ds) == 0:
+        raise DataError(f"{data}: no training samples")
+
+    run_cfg_path = run / "train_config.json"
+    ckpt = latest_checkpoint(run) if resume else None
+    if run_cfg_path.exists() and not resume:
+        raise ValueError(f"{run}: already holds a training run; pass --resume to continue it or choose another --out")
+    if resume and ckpt is None and run_cfg_path.exists():
+        raise ValueError(f"{run}: has no complete checkpoint to resume from")
+
+    pcfg = policy_config or preset(cfg.preset)
+    pcfg.text_dim = int(train_ds[0][text_key].shape[-1])
+    pcfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
+    torch.manual_seed(cfg.seed)
+    model = DiffuserActor(pcfg)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad} if cfg.ema_decay else None
+    start, history = 0, []
+    if ckpt is not None:
+        from safetensors.torch import load_file
+
+        model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)
+        load_optimizer(opt, model, ckpt)
+        if ema is not None and (ckpt / "ema.safetensors").exists():
+            ema = load_file(str(ckpt / "ema.safetensors"))
+        state = json.loads((ckpt / "trainer_state.json").read_text())
+        start, history = int(state["step"]), state.get("history", [])
+    elif rank == 0:
+        run.mkdir(parents=True, exist_ok=True)
+        write_json(run_cfg_path, {"train": asdict(cfg), "data": str(data.resolve()), "text_embedding": text})
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model)
+    per_rank = cfg.batch_size // world
+
+    def checkpoint(step: int) -> None:
+        if rank == 0:
+            save_checkpoint(run, step, model, opt, ema, {"history": history, "world_size": world})
+
+    step = start
+    model.train()
+    try:
+        while step < cfg.steps:
+            g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+            idx = torch.randint(0, len(train_ds), (cfg.batch_size,), generator=g)
+            t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g)
+            sl = slice(rank * per_rank, (rank + 1) * per_rank)
+            batch = _collate(train_ds, idx[sl])
+            out = net(batch, text_key, (t[sl], e_pos[sl], e_rot[sl]))
+            opt.zero_grad(set_to_none=True)
+            out["loss"].backward()
+            opt.step()
+            if ema is not None:
+                with torch.no_grad():
+                    for n, p in model.named_parameters():
+                        if n in ema:
+                            ema[n].mul_(cfg.ema_decay).add_(p.detach(), alpha=1 - cfg.ema_decay)
+            step += 1
+            log = {k: round(float(v.detach()), 5) for k, v in out.items()}
+            if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps) and rank == 0:
+                log.update(validate(model, val_ds, text_key, cfg.val_samples, cfg.seed))
+                history.append({"step": step, **log})
+            if on_step and rank == 0:
+                on_step(step, log)
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                checkpoint(step)
+    except KeyboardInterrupt:
+        checkpoint(step)
+        raise
+    checkpoint(step)
+    if rank == 0:
+        model.save_pretrained(run / "final")
+        if ema is not None:  # the EMA weights as a second, directly loadable policy
+            from copy import deepcopy
+
+            averaged = deepcopy(model)
+            with torch.no_grad():
+                for n, p in averaged.named_parameters():
+                    if n in ema:
+                        p.copy_(ema[n])
+            averaged.save_pretrained(run / "final_ema")
+    return {"step": step, "history": history, "run": str(run)}

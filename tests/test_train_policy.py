@@ -1,0 +1,106 @@
+import os
+import subprocess
+import sys
+
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.training.train_policy import TrainConfig, split_files, train
+
+TINY = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_tokens=1,
+            num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=1,
+            num_branch_layers=1, fps_factor=8, inference_steps=5)
+
+
+@pytest.fixture(scope="module")
+def h5data(desk_data, tmp_path_factory):
+    from el3dd_core.data.preprocess import PreprocessConfig, preprocess
+    from el3dd_core.encoders.text import load_sbert
+
+    dst = tmp_path_factory.mktemp("h5train")
+    preprocess(desk_data[0], dst, PreprocessConfig(), text_encoders=(load_sbert("minilm"),))
+    return dst
+
+
+def _cfg(**kw):
+    base = dict(steps=4, batch_size=4, checkpoint_every=2, val_every=4, val_fraction=0.0, val_samples=2, seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_resume_equals_uninterrupted(h5data, tmp_path):
+    full = train(h5data, tmp_path / "full", _cfg(), policy_config=PolicyConfig(**TINY))
+    assert full["step"] == 4
+    train(h5data, tmp_path / "part", _cfg(steps=2), policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "part", _cfg(steps=4), resume=True, policy_config=PolicyConfig(**TINY))
+    a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_refuses_existing_run_and_unprocessed_data(h5data, tmp_path):
+    from el3dd_core.data.calvin_split import DataError
+
+    train(h5data, tmp_path / "r", _cfg(steps=1, val_every=0), policy_config=PolicyConfig(**TINY))
+    with pytest.raises(ValueError, match="already holds a training run"):
+        train(h5data, tmp_path / "r", _cfg(steps=1), policy_config=PolicyConfig(**TINY))
+    with pytest.raises(DataError, match="not a preprocessed"):
+        train(tmp_path, tmp_path / "x", _cfg(), policy_config=PolicyConfig(**TINY))
+    with pytest.raises(DataError, match="no instruction embedding"):
+        train(h5data, tmp_path / "y", _cfg(text_embedding="clip_nope"), policy_config=PolicyConfig(**TINY))
+
+
+def test_validation_metrics_are_logged(h5data, tmp_path):
+    out = train(h5data, tmp_path / "v", _cfg(steps=2, val_every=2, val_fraction=0.5), policy_config=PolicyConfig(**TINY))
+    last = out["history"][-1]
+    assert {"val_pos_mm", "val_rot_deg", "val_gripper_acc"} <= set(last) and last["val_pos_mm"] > 0
+
+
+def test_split_keeps_whole_episodes():
+    files = [f"episodes/ann_{i:06d}.h5" for i in range(10)]
+    tr, va = split_files(files, 0.2)
+    assert len(va) == 2 and not set(tr) & set(va) and len(tr) + len(va) == 10
+
+
+_DDP = r"""
+import sys, torch
+from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.training.train_policy import TrainConfig, train
+cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5)
+train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
+""" % TINY
+
+
+def test_ddp_two_processes_equal_one(h5data, tmp_path):
+    script = tmp_path / "ddp.py"
+    script.write_text(_DDP)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, str(script), str(h5data), str(tmp_path / "one")], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
+                        str(script), str(h5data), str(tmp_path / "two")], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a = load_file(str(tmp_path / "one" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "two" / "final" / "model.safetensors"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=2e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("args,problem", [(["--preset", "huge"], "unknown preset"), (["--diffusion", "latent"], "not built yet"),
+                                          (["--components", "lseg"], "not built yet")])
+def test_cli_bad_input(h5data, tmp_path, args, problem):
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
+                       capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and problem in lines[0]
+
+
+def test_cli_unprocessed_data(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(tmp_path), "--out", str(tmp_path / "r"),
+                        "--steps", "1"], capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and "not a preprocessed" in lines[0] and str(tmp_path) in lines[0]
