@@ -104,3 +104,23 @@ def test_cli_unprocessed_data(tmp_path):
                         "--steps", "1"], capture_output=True, text=True)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 1 and len(lines) == 1 and "not a preprocessed" in lines[0] and str(tmp_path) in lines[0]
+
+
+def test_trained_policy_predicts_from_a_desk_observation(h5data, tmp_path, desk):
+    import numpy as np
+
+    from el3dd_core.policy.inference import Policy
+
+    train(h5data, tmp_path / "p", _cfg(steps=2, val_every=0), policy_config=PolicyConfig(**TINY))
+    policy = Policy.from_pretrained(tmp_path / "p" / "final")
+    obs = desk.reset()
+    obs = desk.get_obs(("static", "gripper"))
+    out = policy.predict(obs, "open the drawer", torch.Generator().manual_seed(0))
+    assert out["xyz"].shape == (19, 3) and out["euler"].shape == (19, 3) and out["quat_xyzw"].shape == (19, 4)
+    assert set(np.unique(out["gripper"])) <= {-1.0, 1.0} and np.all(np.isfinite(out["xyz"]))
+    # Without stored camera parameters the CALVIN/desk defaults give the same points, so the same plan.
+    bare = {k: v for k, v in obs.items() if k != "cameras"}
+    again = policy.predict(bare, "open the drawer", torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(again["xyz"], out["xyz"], atol=1e-5)
+    with pytest.raises(ValueError, match="lacks the gripper camera"):
+        policy.predict({**obs, "rgb_obs": {"rgb_static": obs["rgb_obs"]["rgb_static"]}}, "open the drawer")

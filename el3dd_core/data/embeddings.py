@@ -7,6 +7,7 @@ Each file holds one encoder's features for every unique instruction, keyed by th
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -35,6 +36,7 @@ def write_embeddings(dst: Path, encoder, texts: list[str]) -> Path:
     with atomic_path(path, ".h5") as tmp:
         with h5py.File(tmp, "w") as h:
             h.attrs["encoder_id"] = encoder.encoder_id
+            h.attrs["encoder_spec"] = json.dumps(getattr(encoder, "spec", {}))
             h.create_dataset("texts", data=np.array([t.encode() for t in texts], dtype=h5py.string_dtype()))
             h.create_dataset("features", data=feats.astype(np.float32))
             if mask is not None:
@@ -50,3 +52,8 @@ def read_embeddings(path: Path) -> tuple[str, dict[str, np.ndarray], dict[str, n
         masks = h["mask"][:] if "mask" in h else None
         enc = str(h.attrs["encoder_id"])
     return enc, dict(zip(texts, feats)), (dict(zip(texts, masks)) if masks is not None else None)
+
+
+def read_encoder_spec(path: Path) -> dict:
+    with h5py.File(path, "r") as h:
+        return json.loads(h.attrs.get("encoder_spec", "{}"))

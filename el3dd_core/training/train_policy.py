@@ -119,6 +119,11 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     text_key = f"text_{text}"
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
     dcfg = DatasetConfig(embeddings=(text,), augment=cfg.augment)
+    from el3dd_core.data.embeddings import read_encoder_spec
+
+    # What inference needs to turn an observation + sentence into model inputs as training did.
+    processor = {"text_embedding": text, "text_encoder": read_encoder_spec(data / "embeddings" / f"{text}.h5"),
+                 "cameras": list(dcfg.cameras), "resize": dcfg.resize, "crop": list(dcfg.crop)}
     train_ds = EpisodeDataset(data, dcfg, files=train_files, seed=cfg.seed)
     val_ds = EpisodeDataset(data, DatasetConfig(embeddings=(text,)), files=val_files)
     if len(train_ds) == 0:
@@ -194,6 +199,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     checkpoint(step)
     if rank == 0:
         model.save_pretrained(run / "final")
+        write_json(run / "final" / "processor.json", processor)
         if ema is not None:  # the EMA weights as a second, directly loadable policy
             from copy import deepcopy
 
@@ -203,4 +209,5 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
                     if n in ema:
                         p.copy_(ema[n])
             averaged.save_pretrained(run / "final_ema")
+            write_json(run / "final_ema" / "processor.json", processor)
     return {"step": step, "history": history, "run": str(run)}

@@ -1,0 +1,95 @@
+"""``Policy``: a trained checkpoint + its processor, from a CALVIN/desk observation and a sentence to poses.
+
+``predict(observation, instruction)`` takes calvin_env's (or the desk's) observation dict: images
+and depth of the trained cameras, ``robot_obs``, and optionally ``cameras`` (intrinsics and
+T_world_cam; without it CALVIN's fixed static camera and rigid gripper camera are used). It
+returns absolute poses: the relative prediction added back onto the current gripper, as 3DDA
+executes it. The instruction is embedded once and cached.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from el3dd_core.data.dataset import lift_depth
+from el3dd_core.encoders.image import prepare_rgb
+from el3dd_core.geometry.rotations import euler_to_6d, euler_to_matrix, matrix_to_euler, matrix_to_quat, sixd_to_matrix
+from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
+from el3dd_core.sim import cameras as C
+
+
+class Policy:
+    def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None):
+        self.model = model.eval()
+        self.processor = processor
+        self._encoder = text_encoder
+        self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor | None]] = {}
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, text_encoder=None) -> "Policy":
+        path = Path(path)
+        proc = path / "processor.json"
+        if not proc.exists():
+            raise CheckpointError(f"{path}: no processor.json (not a policy written by el3dd train-ldm)")
+        return cls(DiffuserActor.from_pretrained(path), json.loads(proc.read_text()), text_encoder)
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.processor["cameras"])
+
+    def _text(self, instruction: str):
+        if instruction not in self._text_cache:
+            if self._encoder is None:
+                from el3dd_core.encoders.text import load_text_encoder
+
+                self._encoder = load_text_encoder(self.processor["text_encoder"])
+            if hasattr(self._encoder, "encode_tokens"):
+                feats, mask = self._encoder.encode_tokens([instruction])
+                self._text_cache[instruction] = (torch.from_numpy(feats), torch.from_numpy(mask))
+            else:
+                self._text_cache[instruction] = (torch.from_numpy(self._encoder.encode([instruction])), None)
+        return self._text_cache[instruction]
+
+    def _camera_inputs(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        size, crop = int(self.processor["resize"]), tuple(self.processor["crop"])
+        robot_obs = np.asarray(obs["robot_obs"], dtype=np.float64)
+        rgbs, pcds = [], []
+        for cam in self.cameras:
+            try:
+                rgb, depth = obs["rgb_obs"][f"rgb_{cam}"], obs["depth_obs"][f"depth_{cam}"]
+            except KeyError:
+                raise ValueError(f"observation lacks the {cam} camera this policy was trained on") from None
+            params = obs.get("cameras", {}).get(cam)
+            if params is not None:
+                K, T = np.asarray(params["intrinsics"]), np.asarray(params["T_world_cam"])
+            else:
+                K = C.CAMERAS[cam].intrinsics
+                T = C.STATIC_T_WORLD_CAM if cam == "static" else C.gripper_pose(robot_obs)
+            pts = lift_depth(torch.from_numpy(np.asarray(depth, dtype=np.float32))[None],
+                             torch.from_numpy(K).float()[None], torch.from_numpy(T).float()[None])
+            if pts.shape[-1] != size:
+                pts = F.interpolate(pts, size=(size, size), mode="nearest")
+            rgbs.append(prepare_rgb(np.asarray(rgb), size, crop))
+            pcds.append(pts[0, :, crop[0] : crop[1], crop[0] : crop[1]])
+        return torch.stack(rgbs)[None], torch.stack(pcds)[None]
+
+    @torch.inference_mode()
+    def predict(self, observation: dict, instruction: str, generator: torch.Generator | None = None,
+                steps: int | None = None) -> dict[str, np.ndarray]:
+        """-> xyz (P, 3), euler (P, 3), quat_xyzw (P, 4), gripper (P,) in {-1, 1}: absolute poses."""
+        robot_obs = np.asarray(observation["robot_obs"], dtype=np.float64)
+        rgb, pcd = self._camera_inputs(observation)
+        grip = np.concatenate([robot_obs[:3], euler_to_6d(robot_obs[3:6]), [float(robot_obs[14] > 0)]])
+        text, mask = self._text(instruction)
+        inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip).float()[None, None], text, mask, rgb)
+        out = self.model.sample(inputs, generator, steps)
+        xyz = out["xyz"][0].double().numpy() + robot_obs[:3]
+        rel = matrix_to_euler(sixd_to_matrix(out["rotation_6d"][0].double().numpy()))
+        euler = (rel + robot_obs[3:6] + np.pi) % (2 * np.pi) - np.pi  # 3DDA: Euler deltas added back
+        return {"xyz": xyz, "euler": euler, "quat_xyzw": matrix_to_quat(euler_to_matrix(euler)),
+                "gripper": np.where(out["open"][0].numpy() > 0.5, 1.0, -1.0)}
