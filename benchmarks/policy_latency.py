@@ -1,0 +1,82 @@
+"""Policy inference latency at a preset (default 3dda-calvin), batch 1, random weights, CPU threads as set.
+
+Reports full inference (encoder + N denoising steps) and one denoising step, fp32 and bf16
+autocast, with FLOPs counted by torch's FlopCounterMode and the fraction of a given matmul peak.
+Reference on this machine type (DESIGN §2, issue 8): the 3DDA code takes 790-840 ms full and
+24-31 ms per step; fp32 floor ~250 ms / 6.8 ms at ~300 GFLOP/s.
+
+    python benchmarks/policy_latency.py --threads 2 --out benchmarks/results/policy_latency.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from el3dd_core.policy.configuration import preset
+from el3dd_core.policy.modeling import DiffuserActor
+from report import emit
+
+
+def _inputs(cfg, b=1):
+    s = cfg.image_size
+    return {"rgb": torch.rand(b, cfg.num_cameras, 3, s, s), "features": None,
+            "pcd": torch.rand(b, cfg.num_cameras, 3, s, s) * 2 - 1, "text": torch.randn(b, cfg.text_tokens, cfg.text_dim),
+            "text_mask": None, "gripper_pos": torch.zeros(b, 3)}
+
+
+def _median_ms(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1000)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="3dda-calvin")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--peak-gflops", type=float, default=300.0, help="measured fp32 matmul peak (DESIGN §8)")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = preset(args.preset)
+    if cfg.backbone == "clip_rn50":
+        cfg.backbone_weights = "random"
+    torch.manual_seed(0)
+    model = DiffuserActor(cfg).eval()
+    inputs = _inputs(cfg)
+    with torch.inference_mode():
+        ctx, lang, mask = model.encode(inputs)
+        x = torch.randn(1, cfg.num_poses, 3 + cfg.rotation_dim)
+        t = torch.zeros(1, dtype=torch.long)
+        with FlopCounterMode(display=False) as fc:
+            model.sample(inputs)
+        full_flops = fc.get_total_flops()
+        with FlopCounterMode(display=False) as fc:
+            model.denoiser(x, t, ctx, lang, mask)
+        step_flops = fc.get_total_flops()
+        report = {"benchmark": "policy_latency", "preset": args.preset, "threads": args.threads, "batch": 1,
+                  "steps": cfg.inference_steps, "gflop_full": round(full_flops / 1e9, 2), "gflop_step": round(step_flops / 1e9, 3)}
+        for dtype in ("fp32", "bf16"):
+            ctxm = torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else torch.autocast("cpu", enabled=False)
+            with ctxm:
+                model.sample(inputs)  # warm-up
+                full = _median_ms(lambda: model.sample(inputs), args.repeats)
+                step = _median_ms(lambda: model.denoiser(x, t, ctx, lang, mask), args.repeats * 4)
+            report[dtype] = {"full_ms": round(full, 1), "step_ms": round(step, 2),
+                             "full_fraction_of_peak": round(full_flops / (full / 1000) / (args.peak_gflops * 1e9), 3),
+                             "step_fraction_of_peak": round(step_flops / (step / 1000) / (args.peak_gflops * 1e9), 3)}
+    emit(report, args.out)
+
+
+if __name__ == "__main__":
+    main()
