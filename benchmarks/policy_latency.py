@@ -54,18 +54,20 @@ def main() -> None:
     torch.manual_seed(0)
     model = DiffuserActor(cfg).eval()
     inputs = _inputs(cfg)
-    with torch.inference_mode():
-        ctx, lang, mask = model.encode(inputs)
+    with torch.enable_grad():  # FlopCounterMode's module hooks need autograd (not no_grad or inference mode)
+        with FlopCounterMode(display=False) as fc:
+            ctx, lang, mask = model.encode(inputs)
+        encoder_flops = fc.get_total_flops()
         x = torch.randn(1, cfg.num_poses, 3 + cfg.rotation_dim)
         t = torch.zeros(1, dtype=torch.long)
         with FlopCounterMode(display=False) as fc:
-            model.sample(inputs)
-        full_flops = fc.get_total_flops()
-        with FlopCounterMode(display=False) as fc:
             model.denoiser(x, t, ctx, lang, mask)
         step_flops = fc.get_total_flops()
+        full_flops = encoder_flops + cfg.inference_steps * step_flops
+    with torch.inference_mode():
+        ctx, lang, mask = model.encode(inputs)
         report = {"benchmark": "policy_latency", "preset": args.preset, "threads": args.threads, "batch": 1,
-                  "steps": cfg.inference_steps, "gflop_full": round(full_flops / 1e9, 2), "gflop_step": round(step_flops / 1e9, 3)}
+                  "steps": cfg.inference_steps, "gflop_encoder": round(encoder_flops / 1e9, 2), "gflop_full": round(full_flops / 1e9, 2), "gflop_step": round(step_flops / 1e9, 3)}
         for dtype in ("fp32", "bf16"):
             ctxm = torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bf16" else torch.autocast("cpu", enabled=False)
             with ctxm:
