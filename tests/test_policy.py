@@ -114,3 +114,17 @@ def test_farthest_point_sampling_spreads_out():
     x = torch.tensor([[[0.0, 0], [0.01, 0], [1, 0], [1.01, 0], [0, 1], [0.5, 0.5]]])
     idx = farthest_point_sampling(x, 3)[0].tolist()
     assert idx[0] == 0 and set(idx) & {2, 3} and 4 in idx
+
+
+def test_cached_context_keys_values_change_nothing():
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny()).eval()
+    batch = _batch()
+    inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
+    with torch.no_grad():
+        ctx, lang, mask = m.encode(inp)
+        x, t = torch.randn(2, 19, 9), torch.tensor([3, 17])
+        cached = m.denoiser(x, t, ctx, lang, mask)
+        plain = m.denoiser(x, t, {k: v for k, v in ctx.items() if not k.endswith("_kv")}, lang, mask)
+    for a, b in zip(cached, plain):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)

@@ -33,8 +33,9 @@ class TrajectoryDenoiser(nn.Module):
         self.rot_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.rotation_dim))
         self.rotary = RotaryPositionEncoding3D(d)
 
-    def prepare(self, scene, scene_pos, gripper_pos):
-        """Everything that does not change across denoising steps: computed once per prediction."""
+    def prepare(self, scene, scene_pos, gripper_pos, lang=None):
+        """Everything that does not change across denoising steps: computed once per prediction,
+        including the keys/values of the constant contexts (scene tokens, language tokens)."""
         rot = self.rotary
         scene_rot = rot(scene_pos)
         q = self.proprio_query.expand(scene.shape[0], -1, -1)
@@ -47,7 +48,12 @@ class TrajectoryDenoiser(nn.Module):
         gather = idx.unsqueeze(-1)
         fps = torch.gather(scene, 1, gather.expand(-1, -1, scene.shape[-1]))
         fps_pos = torch.gather(scene_pos, 1, gather.expand(-1, -1, 3))
-        return {"scene": scene, "scene_rot": scene_rot, "proprio": proprio, "fps": fps, "fps_rot": rot(fps_pos)}
+        ctx = {"scene": scene, "scene_rot": scene_rot, "proprio": proprio, "fps": fps, "fps_rot": rot(fps_pos)}
+        ctx["scene_kv"] = [layer.context_kv(scene, scene_rot) for layer in self.scene_cross]
+        if lang is not None:
+            lang_layers = [self.lang_cross, *self.self_lang, self.pos_lang, self.rot_lang]
+            ctx["lang_kv"] = [layer.context_kv(lang) for layer in lang_layers]
+        return ctx
 
     def forward(self, noisy: torch.Tensor, t: torch.Tensor, ctx: dict, lang: torch.Tensor, lang_mask=None):
         """noisy (B, P, 3 + rot) in normalised units; t (B,). Returns (pos eps, rot eps, open logits)."""
@@ -56,20 +62,22 @@ class TrajectoryDenoiser(nn.Module):
         signal = self.time_mlp(sinusoidal_embedding(t, d)) + ctx["proprio"]
         x = self.traj_in(noisy) + sinusoidal_embedding(torch.arange(p, device=noisy.device), d)[None]
         x_rot = self.rotary(noisy[..., :3])
-        x = self.lang_cross(x, context=lang, signal=signal, context_mask=lang_mask)
-        for layer in self.scene_cross:
-            x = layer(x, context=ctx["scene"], signal=signal, x_rot=x_rot, c_rot=ctx["scene_rot"])
+        lkv = ctx.get("lang_kv") or [None] * (len(self.self_lang) + 3)
+        skv = ctx.get("scene_kv") or [None] * len(self.scene_cross)
+        x = self.lang_cross(x, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[0])
+        for layer, kv in zip(self.scene_cross, skv):
+            x = layer(x, context=ctx["scene"], signal=signal, x_rot=x_rot, c_rot=ctx["scene_rot"], kv=kv)
         feats = torch.cat([x, ctx["fps"]], dim=1)
         rots = tuple(torch.cat([a, c], dim=1) for a, c in zip(x_rot, ctx["fps_rot"]))
         for i, layer in enumerate(self.self_attn):
             feats = layer(feats, signal=signal, x_rot=rots)
             if i < len(self.self_lang):
-                feats = self.self_lang[i](feats, context=lang, signal=signal, context_mask=lang_mask)
+                feats = self.self_lang[i](feats, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[1 + i])
         pos_f, rot_f = feats, feats
         for layer in self.pos_branch:
             pos_f = layer(pos_f, signal=signal, x_rot=rots)
         for layer in self.rot_branch:
             rot_f = layer(rot_f, signal=signal, x_rot=rots)
-        pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask)
-        rot_f = self.rot_lang(rot_f[:, :p], context=lang, signal=signal, context_mask=lang_mask)
+        pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[-2])
+        rot_f = self.rot_lang(rot_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[-1])
         return self.pos_head(pos_f), self.rot_head(rot_f), self.open_head(pos_f)

@@ -59,15 +59,23 @@ class Attention(nn.Module):
         self.q, self.v, self.o = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.k = nn.Linear(dim, dim, bias=False)
 
-    def forward(self, query, key, value, q_rot=None, k_rot=None, key_mask=None):
-        q, k, v = self.q(query), self.k(key), self.v(value)
-        if q_rot is not None:
-            q = apply_rotary(q, *q_rot)
+    def project_kv(self, context, k_rot=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values of a context, head-split: computed once when the context is constant."""
+        k, v = self.k(context), self.v(context)
         if k_rot is not None:
             k = apply_rotary(k, *k_rot)
+        b, n, d = k.shape
+        h = self.heads
+        return k.reshape(b, n, h, d // h).transpose(1, 2), v.reshape(b, n, h, d // h).transpose(1, 2)
+
+    def forward(self, query, key, value, q_rot=None, k_rot=None, key_mask=None, kv=None):
+        q = self.q(query)
+        if q_rot is not None:
+            q = apply_rotary(q, *q_rot)
         b, nq, d = q.shape
         h = self.heads
-        q, k, v = (t.reshape(b, -1, h, d // h).transpose(1, 2) for t in (q, k, v))
+        k, v = kv if kv is not None else self.project_kv(key, k_rot)
+        q = q.reshape(b, nq, h, d // h).transpose(1, 2)
         mask = None if key_mask is None else key_mask[:, None, None, :]
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.o(out.transpose(1, 2).reshape(b, nq, d))
@@ -86,11 +94,11 @@ class AttentionLayer(nn.Module):
         self.adaln = AdaLN(dim) if conditioned else None
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None):
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None):
         q = x if self.adaln is None else self.adaln(x, signal)
         ctx = q if context is None else context
         c_rot = x_rot if context is None else c_rot
-        return self.norm(x + self.attn(q, ctx, ctx, x_rot, c_rot, context_mask))
+        return self.norm(x + self.attn(q, ctx, ctx, x_rot, c_rot, context_mask, kv))
 
 
 class FeedForwardLayer(nn.Module):
@@ -114,8 +122,11 @@ class Block(nn.Module):
         self.attn = AttentionLayer(dim, heads, conditioned)
         self.ffn = FeedForwardLayer(dim, conditioned=conditioned)
 
-    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None):
-        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask), signal)
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None):
+        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask, kv), signal)
+
+    def context_kv(self, context, c_rot=None):
+        return self.attn.attn.project_kv(context, c_rot)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:

@@ -65,7 +65,7 @@ class DiffuserActor(nn.Module):
 
     def encode(self, inputs: dict) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
         scene, pos, lang = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"], inputs["features"])
-        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"]), lang, inputs["text_mask"]
+        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang), lang, inputs["text_mask"]
 
     # ------------------------------------------------------------ training
     def forward(self, batch: dict, text_key: str, noise: tuple | None = None) -> dict:
