@@ -198,3 +198,15 @@ def test_workers_give_the_same_files(processed, tmp_path):
     with h5py.File(dst / meta["files"][0], "r") as a, h5py.File(tmp_path / "w2" / meta["files"][0], "r") as b:
         np.testing.assert_array_equal(a["targets/trajectory"][:], b["targets/trajectory"][:])
         np.testing.assert_array_equal(a["rgb_gripper"][:], b["rgb_gripper"][:])
+
+
+def test_augmentation_varies_by_round_and_repeats_within_one(processed):
+    _, dst, _ = processed
+    ds = EpisodeDataset(dst, DatasetConfig(augment="rescale"))
+    a = ds[0]["rgb"]
+    torch.testing.assert_close(ds[0]["rgb"], a)  # same round, same draw: resumable
+    ds.augment_round = 1
+    others = [ds[0]["rgb"]]
+    ds.augment_round = 2
+    others.append(ds[0]["rgb"])
+    assert any(not torch.equal(a, o) for o in others)  # a new round draws a new rescale

@@ -124,3 +124,13 @@ def test_trained_policy_predicts_from_a_desk_observation(h5data, tmp_path, desk)
     np.testing.assert_allclose(again["xyz"], out["xyz"], atol=1e-5)
     with pytest.raises(ValueError, match="lacks the gripper camera"):
         policy.predict({**obs, "rgb_obs": {"rgb_static": obs["rgb_obs"]["rgb_static"]}}, "open the drawer")
+
+
+def test_resume_is_bit_exact_with_augmentation(h5data, tmp_path):
+    cfg = dict(augment="rescale", val_every=0)
+    train(h5data, tmp_path / "full", _cfg(**cfg), policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "part", _cfg(steps=2, **cfg), policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "part", _cfg(steps=4, **cfg), resume=True, policy_config=PolicyConfig(**TINY))
+    a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)

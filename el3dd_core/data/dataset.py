@@ -102,6 +102,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
                 raise DataError(f"{cache_path(self.root, self.cfg.feature_cache, missing[0])}: no cached features "
                                 f"({len(missing)} episodes lack them; preprocess with --feature-cache)")
         self.seed = seed
+        # The augmentation of sample i is drawn from (seed, i, augment_round): the trainer sets the
+        # round to the step number, so every step sees fresh draws and a resumed run the same ones.
+        self.augment_round = 0
         self._handles: dict[int, h5py.File] = {}
         self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each)
         self._pid = None
@@ -173,7 +176,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         pts = torch.stack(ptss)
         rgb = None if rgbs[0] is None else torch.stack(rgbs)
         if self.cfg.augment == "rescale":
-            rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, torch.initial_seed() % (2**31)]))
+            rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
         if "targets" in small:
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}

@@ -174,6 +174,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             idx = torch.randint(0, len(train_ds), (cfg.batch_size,), generator=g)
             t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g)
             sl = slice(rank * per_rank, (rank + 1) * per_rank)
+            train_ds.augment_round = step
             batch = _collate(train_ds, idx[sl])
             out = net(batch, text_key, (t[sl], e_pos[sl], e_rot[sl]))
             opt.zero_grad(set_to_none=True)
