@@ -7,42 +7,16 @@ import sys
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from el3dd_cli.ui import console, fail, progress_bar, run_stage
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="el3dd: language-conditioned 3D diffusion policies (EL3DD / 3D Diffuser Actor) on CALVIN and the built-in desk.")
-console = Console(stderr=True)
-
-
-def progress_bar() -> Progress:
-    return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
-                    transient=True)  # the summary line replaces the bars; an error is its own single line
-
-
-def run_stage(progress: Progress, work, errors: tuple, kept: str, out: Path):
-    """Run ``work()``; bad input -> one-line error; Ctrl-C -> say what is kept and how to resume."""
-    try:
-        return work()
-    except errors as e:
-        progress.stop()
-        fail(str(e))
-    except KeyboardInterrupt:
-        progress.stop()
-        console.print(f"interrupted: finished {kept} are kept; run the same command again to resume ({out})")
-        raise typer.Exit(code=130)
 
 
 @app.callback()
 def _root() -> None:
     """el3dd: language-conditioned 3D diffusion policies on CALVIN and the built-in desk."""
-
-
-def fail(message: str) -> None:
-    """One line on stderr, exit status 1: what a user sees for bad input."""
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
-    raise typer.Exit(code=1)
 
 
 @app.command()
@@ -198,6 +172,12 @@ def train_ldm(
                            (DataError, EncoderError, ValueError), "checkpoints", out)
     last = result["history"][-1] if result["history"] else {}
     console.print(f"trained {result['step']} steps -> {out / 'final'}" + (f" (val {last})" if last else ""), soft_wrap=True)
+
+
+from el3dd_cli.evaluate import evaluate, merge_eval  # noqa: E402  (commands register on import)
+
+app.command("evaluate")(evaluate)
+app.command("merge-eval")(merge_eval)
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -35,6 +35,34 @@ def desk_data(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def desk_h5(desk_data, tmp_path_factory):
+    """``desk_data`` preprocessed with the packaged MiniLM sentence embeddings."""
+    from el3dd_core.data.preprocess import PreprocessConfig, preprocess
+    from el3dd_core.encoders.text import load_sbert
+
+    dst = tmp_path_factory.mktemp("h5train")
+    preprocess(desk_data[0], dst, PreprocessConfig(), text_encoders=(load_sbert("minilm"),))
+    return dst
+
+
+TINY_POLICY = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_tokens=1,
+                   num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=1,
+                   num_branch_layers=1, fps_factor=8, inference_steps=5)
+
+
+@pytest.fixture(scope="session")
+def tiny_policy(desk_h5, tmp_path_factory):
+    """A tiny desk policy trained for 2 steps: for tests of what consumes a policy, not of its quality."""
+    from el3dd_core.policy.configuration import PolicyConfig
+    from el3dd_core.training.train_policy import TrainConfig, train
+
+    run = tmp_path_factory.mktemp("tiny_policy") / "run"
+    train(desk_h5, run, TrainConfig(steps=2, batch_size=2, checkpoint_every=2, val_every=0, val_fraction=0.0, seed=0),
+          policy_config=PolicyConfig(**TINY_POLICY))
+    return run
+
+
+@pytest.fixture(scope="session")
 def tiny_clip_name(tmp_path_factory):
     """A random-weight, 1-layer open_clip config (no download), registered under a test name."""
     import json

@@ -16,13 +16,8 @@ TINY = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_si
 
 
 @pytest.fixture(scope="module")
-def h5data(desk_data, tmp_path_factory):
-    from el3dd_core.data.preprocess import PreprocessConfig, preprocess
-    from el3dd_core.encoders.text import load_sbert
-
-    dst = tmp_path_factory.mktemp("h5train")
-    preprocess(desk_data[0], dst, PreprocessConfig(), text_encoders=(load_sbert("minilm"),))
-    return dst
+def h5data(desk_h5):
+    return desk_h5
 
 
 def _cfg(**kw):

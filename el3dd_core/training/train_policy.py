@@ -59,6 +59,14 @@ class TrainConfig:
         preset(self.preset)  # validates the name
 
 
+def _camera_shapes(h5_path: Path, cameras) -> dict:
+    """Image height x width per camera as trained: evaluation refuses a simulator rendering others."""
+    import h5py
+
+    with h5py.File(h5_path, "r") as h:
+        return {c: list(h[f"rgb_{c}"].shape[1:3]) for c in cameras}
+
+
 def split_files(files: list[str], val_fraction: float) -> tuple[list[str], list[str]]:
     """Held-out episodes: every k-th file (deterministic, whole episodes never straddle the split)."""
     if val_fraction <= 0 or len(files) < 2:
@@ -123,7 +131,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
     processor = {"text_embedding": text, "text_encoder": read_encoder_spec(data / "embeddings" / f"{text}.h5"),
-                 "cameras": list(dcfg.cameras), "resize": dcfg.resize, "crop": list(dcfg.crop)}
+                 "cameras": list(dcfg.cameras), "resize": dcfg.resize, "crop": list(dcfg.crop),
+                 "camera_shapes": _camera_shapes(data / meta["files"][0], dcfg.cameras)}
     train_ds = EpisodeDataset(data, dcfg, files=train_files, seed=cfg.seed)
     val_ds = EpisodeDataset(data, DatasetConfig(embeddings=(text,)), files=val_files)
     if len(train_ds) == 0:

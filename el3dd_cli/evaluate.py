@@ -1,0 +1,125 @@
+"""``el3dd evaluate`` and ``el3dd merge-eval``: argument parsing and the results table."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from el3dd_cli.ui import console, fail, progress_bar, run_stage
+
+
+def _parse_shard(shard: str | None) -> tuple[int, int]:
+    if shard is None:  # under torchrun each rank takes its own shard
+        rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+        return rank, world
+    try:
+        i, n = (int(x) for x in shard.split("/"))
+    except ValueError:
+        fail(f"--shard must look like i/n (e.g. 0/4), got {shard!r}")
+    return i, n
+
+
+def _parse_record(record: str) -> tuple[int, ...]:
+    if not record:
+        return ()
+    try:
+        return tuple(int(x) for x in record.split(",") if x.strip())
+    except ValueError:
+        fail(f"--record must be a comma list of chain indices, got {record!r}")
+
+
+def results_table(summary: dict) -> Table:
+    """The paper's table: success rate of 1..5 tasks in a row and the average length."""
+    cfg = summary["config"]
+    table = Table(title=f"{cfg['policy']} on {cfg['env']}: {summary['chains']} chains, "
+                        f"{cfg['step_budget']} steps per subtask")
+    for k in range(1, 6):
+        table.add_column(f"{k}", justify="right")
+    table.add_column("Avg. Len.", justify="right", style="bold")
+    table.add_row(*[f"{100 * r:.1f}%" for r in summary["success_rates"]], f"{summary['avg_len']:.2f}")
+    return table
+
+
+def task_table(summary: dict) -> Table:
+    table = Table(title="per task")
+    table.add_column("task")
+    table.add_column("success", justify="right")
+    for task, c in sorted(summary["per_task"].items()):
+        table.add_row(task, f"{c['success']}/{c['total']}")
+    return table
+
+
+def evaluate(
+    policy: str = typer.Argument(..., help="A policy folder (train-ldm run or its final/), or expert | random | zero."),
+    env: str = typer.Option("desk", "--env", help="desk (built in) or calvin (needs calvin_env installed)."),
+    calvin_config: str = typer.Option(None, "--calvin-config",
+                                      help="--env calvin: a CALVIN split folder with .hydra/merged_config.yaml (default: calvin_env's conf)."),
+    chains: int = typer.Option(1000, "--chains", help="CALVIN's protocol chains (1000 is the benchmark)."),
+    workers: int = typer.Option(1, "--workers", help="Parallel simulator processes."),
+    step_budget: int = typer.Option(360, "--step-budget", help="Env steps per subtask (CALVIN: 360; 3DDA's code: 1140)."),
+    replan_every: int = typer.Option(None, "--replan-every", help="Execute K poses of a plan before re-planning (default: all)."),
+    inference_steps: int = typer.Option(None, "--inference-steps", help="Denoising steps (default: the policy's)."),
+    seed: int = typer.Option(0, "--seed"),
+    shard: str = typer.Option(None, "--shard", help="i/n: evaluate every n-th chain from i (default under torchrun: RANK/WORLD_SIZE)."),
+    record: str = typer.Option("", "--record", help="Comma list of chain indices to record for el3dd visualize."),
+    out: Path = typer.Option(None, "--out", help="Results folder (default: POLICY/eval-ENV, or eval/POLICY-ENV)."),
+    per_task: bool = typer.Option(False, "--per-task", help="Also print per-task success counts."),
+) -> None:
+    """Run CALVIN's long-horizon protocol: chains of 5 instructions, the average successful length."""
+    from el3dd_core.evaluation.agents import AgentError
+    from el3dd_core.evaluation.envs import EnvError
+    from el3dd_core.evaluation.results import ResultsError
+    from el3dd_core.evaluation.runner import EvalConfig, check_agent, evaluate as run_evaluate
+
+    if workers < 1:
+        fail(f"--workers must be >= 1, got {workers}")
+    try:
+        cfg = EvalConfig(policy=policy, env=env, calvin_config=calvin_config, chains=chains, step_budget=step_budget,
+                         replan_every=replan_every, inference_steps=inference_steps, seed=seed,
+                         shard=_parse_shard(shard), record=_parse_record(record))
+        check_agent(cfg)
+    except (ValueError, EnvError, AgentError) as e:
+        fail(str(e))
+    if out is None:
+        out = (Path(policy) / f"eval-{env}") if Path(policy).is_dir() else Path("eval") / f"{policy}-{env}"
+    with progress_bar() as progress:
+        bar = progress.add_task("evaluate", total=None, info="")
+        lengths: list[int] = []
+
+        def on_start(total: int, resumed: int) -> None:
+            progress.update(bar, total=total)
+
+        def on_chain(result: dict, extra: dict) -> None:
+            lengths.append(result["success"])
+            if result.get("error") and not extra.get("resumed"):
+                progress.console.print(f"chain {result['index']} failed: {result['error']}", highlight=False, soft_wrap=True)
+            progress.update(bar, advance=1, info=f"avg len {sum(lengths) / len(lengths):.2f}")
+
+        summary = run_stage(progress, lambda: run_evaluate(cfg, out, workers=workers, on_chain=on_chain, on_start=on_start),
+                            (ValueError, EnvError, AgentError, ResultsError), "chains", out)
+    console.print(results_table(summary))
+    if per_task:
+        console.print(task_table(summary))
+    i, n = cfg.shard
+    where = out / ("results.json" if n == 1 else f"results-{i}-of-{n}.json")
+    steps_per_s = summary["env_steps"] / summary["chain_seconds"] if summary["chain_seconds"] else 0.0
+    console.print(f"evaluated {summary['chains']} chains (shard {i}/{n}): avg len {summary['avg_len']:.2f}, "
+                  f"{summary['errors']} failed with errors, {steps_per_s:.0f} env steps/s per worker -> {where}", soft_wrap=True)
+
+
+def merge_eval(
+    dirs: list[Path] = typer.Argument(..., help="Evaluation folders holding the shards of one evaluation."),
+    out: Path = typer.Option(..., "--out", help="Where results.json of the whole evaluation goes."),
+) -> None:
+    """Merge the shards of one evaluation (--shard i/n runs) into one results.json."""
+    from el3dd_core.evaluation.results import ResultsError, merge
+
+    try:
+        summary = merge(dirs, out)
+    except ResultsError as e:
+        fail(str(e))
+    console.print(results_table(summary))
+    console.print(f"merged {summary['chains']} chains -> {out / 'results.json'}")

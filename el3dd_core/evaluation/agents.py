@@ -1,0 +1,152 @@
+"""What acts in an evaluation: a trained checkpoint, the scripted expert, or a random/zero policy.
+
+An agent gets ``reset(task, instruction, seed)`` at the start of each subtask (CALVIN resets the
+policy per subtask) and then ``act(observe)`` once per env step, where ``observe(cameras)``
+returns the current observation with only those cameras rendered. A checkpoint policy asks for
+images only when it plans, and executes its plan (absolute poses, gripper +-1) for
+``replan_every`` steps before planning again.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from el3dd_core.sim import cameras as C
+
+REFERENCE_AGENTS = ("expert", "random", "zero")
+Observe = Callable[[tuple], dict]
+
+
+class AgentError(ValueError):
+    """The policy argument names no usable policy, or one that does not fit the simulator."""
+
+
+class PolicyAgent:
+    """A checkpoint written by ``el3dd train-ldm`` (its ``final``/``final_ema`` folder or the run)."""
+
+    def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
+                 inference_steps: int | None = None):
+        from el3dd_core.policy.inference import Policy
+
+        self.path = resolve_policy_path(path)
+        self.policy = Policy.from_pretrained(self.path)
+        missing = [c for c in self.policy.cameras if c not in env_cameras]
+        if missing:
+            raise AgentError(f"{self.path}: trained on camera(s) {', '.join(missing)} that this simulator does not have "
+                             f"(it has {', '.join(env_cameras)})")
+        self.image_shapes = {c: tuple(s) for c, s in self.policy.processor.get(
+            "camera_shapes", {c: (C.CAMERAS[c].height, C.CAMERAS[c].width) for c in self.policy.cameras}).items()}
+        horizon = self.policy.model.cfg.num_poses
+        if replan_every is not None and not 1 <= replan_every <= horizon:
+            raise AgentError(f"--replan-every must be in 1..{horizon} (the policy plans {horizon} poses)")
+        self.replan_every = replan_every or horizon
+        self.inference_steps = inference_steps
+        self.plans = 0
+        self.last_plan = None
+
+    def reset(self, task: str, instruction: str, seed) -> None:
+        import torch
+
+        self.instruction = instruction
+        self.generator = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+        self.plan: list[tuple] = []
+
+    def _check_images(self, obs: dict) -> None:
+        for cam, shape in self.image_shapes.items():
+            got = tuple(np.asarray(obs["rgb_obs"][f"rgb_{cam}"]).shape[:2])
+            if got != shape:
+                raise AgentError(f"{self.path}: trained on {cam} images of {shape[0]}x{shape[1]}, "
+                                 f"the simulator renders {got[0]}x{got[1]}")
+
+    def act(self, observe: Observe):
+        if not self.plan:
+            obs = observe(self.policy.cameras)
+            if self.plans == 0:
+                self._check_images(obs)
+            out = self.policy.predict(obs, self.instruction, self.generator, self.inference_steps)
+            self.plans += 1
+            self.last_plan = np.concatenate([out["xyz"], out["gripper"][:, None]], axis=1)
+            self.plan = [(out["xyz"][i], out["euler"][i], (float(out["gripper"][i]),))
+                         for i in range(self.replan_every)]
+        return self.plan.pop(0)
+
+
+class ExpertAgent:
+    """The privileged scripted expert (desk only): the upper bound of the protocol."""
+
+    def __init__(self, env):
+        if getattr(env, "name", None) != "desk":
+            raise AgentError("the scripted expert reads the desk's privileged state; it runs on --env desk only")
+        self.env = env
+
+    def reset(self, task: str, instruction: str, seed) -> None:
+        from el3dd_core.sim.expert import Expert
+
+        self.expert = Expert(self.env.sim)
+        self.expert._gripper = self.env.sim.gripper_action
+        self.actions = self.expert.actions(task)
+        self.last = None
+
+    def act(self, observe: Observe):
+        try:
+            self.last = next(self.actions)
+        except StopIteration:  # script finished without success: hold still
+            if self.last is None:
+                self.last = np.array([0, 0, 0, 0, 0, 0, self.env.sim.gripper_action])
+        except RuntimeError as e:  # the script found no way to do the task in this state
+            raise RuntimeError(f"expert: {e}") from None
+        return self.last
+
+
+class RandomAgent:
+    """Uniform relative actions in CALVIN's [-1, 1] scaling, gripper flipped at random: a lower bound."""
+
+    def reset(self, task: str, instruction: str, seed) -> None:
+        self.rng = np.random.default_rng(np.random.SeedSequence(seed))
+
+    def act(self, observe: Observe):
+        a = self.rng.uniform(-1, 1, 7)
+        a[6] = 1.0 if a[6] >= 0 else -1.0
+        return a
+
+
+class ZeroAgent:
+    """Holds still with the gripper open: what the oracle grants a policy that does nothing."""
+
+    def reset(self, task: str, instruction: str, seed) -> None:
+        pass
+
+    def act(self, observe: Observe):
+        return np.array([0, 0, 0, 0, 0, 0, 1.0])
+
+
+def resolve_policy_path(path: str | Path) -> Path:
+    """A run folder means its ``final`` policy; any folder must hold processor.json + weights."""
+    p = Path(path)
+    if not p.exists():
+        raise AgentError(f"{p}: no such file or folder (give a policy folder or one of {', '.join(REFERENCE_AGENTS)})")
+    if not (p / "processor.json").exists() and (p / "final" / "processor.json").exists():
+        p = p / "final"
+    if not (p / "processor.json").exists() or not (p / "model.safetensors").exists():
+        raise AgentError(f"{p}: holds no el3dd policy (expected model.safetensors, config.json and processor.json, "
+                         "as written by el3dd train-ldm)")
+    try:
+        json.loads((p / "processor.json").read_text())
+    except json.JSONDecodeError as e:
+        raise AgentError(f"{p / 'processor.json'}: not valid JSON ({e})") from None
+    return p
+
+
+def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None):
+    """``spec``: expert | random | zero | a policy folder."""
+    if spec == "expert":
+        return ExpertAgent(env)
+    if spec == "random":
+        return RandomAgent()
+    if spec == "zero":
+        return ZeroAgent()
+    return PolicyAgent(spec, env.cameras, replan_every, inference_steps)

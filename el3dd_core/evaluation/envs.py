@@ -1,0 +1,93 @@
+"""The simulator side of an evaluation: one small interface over the desk and calvin_env.
+
+An ``EvalEnv`` is stepped without rendering; images are rendered only when ``observe`` is asked
+for cameras, because rendering costs 25-50x a physics step (DESIGN §7) and a policy that
+executes a 19-pose plan looks only once per plan.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from el3dd_core.tasks.symbolic import SceneSpots
+
+ENV_NAMES = ("desk", "calvin")
+
+
+class EnvError(ValueError):
+    """The requested simulator cannot be built (unknown name, not installed, bad config)."""
+
+
+class EvalEnv(Protocol):
+    name: str
+    spots: SceneSpots
+    cameras: tuple[str, ...]
+
+    def reset(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> None: ...
+
+    def step(self, action) -> None: ...
+
+    def observe(self, cameras: tuple[str, ...] = ()) -> dict: ...
+
+    def task_state(self): ...
+
+    def completed(self, start, task: str) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+class DeskEvalEnv:
+    """The built-in desk. A fresh pybullet world per chain (0.14 s) makes every chain's result
+    independent of which chains a worker ran before, hence of the worker count."""
+
+    name = "desk"
+    cameras = ("static", "gripper")
+
+    def __init__(self):
+        from el3dd_core.sim import layout as L
+
+        self.spots = L.DESK_SPOTS
+        self.sim = None
+        self._snapshot = None
+
+    def reset(self, robot_obs, scene_obs) -> None:
+        from el3dd_core.sim.desk_env import DeskEnv
+
+        self.close()
+        self.sim = DeskEnv(render=())
+        self.sim.reset(robot_obs, scene_obs)
+        self._snapshot = self.sim.snapshot()
+
+    def step(self, action) -> None:
+        _, _, _, info = self.sim.step(action, render=())
+        self._snapshot = info["snapshot"]
+
+    def observe(self, cameras: tuple[str, ...] = ()) -> dict:
+        return self.sim.get_obs(render=tuple(cameras))
+
+    def task_state(self):
+        return self._snapshot
+
+    def completed(self, start, task: str) -> bool:
+        from el3dd_core.tasks.oracle import completed_tasks
+
+        return task in completed_tasks(start, self._snapshot, [task])
+
+    def close(self) -> None:
+        if self.sim is not None:
+            self.sim.close()
+            self.sim = None
+
+
+def make_env(name: str, calvin_config: str | None = None) -> EvalEnv:
+    if name == "desk":
+        if calvin_config is not None:
+            raise EnvError("--calvin-config applies to --env calvin only")
+        return DeskEvalEnv()
+    if name == "calvin":
+        from el3dd_core.evaluation.calvin_adapter import CalvinEvalEnv
+
+        return CalvinEvalEnv(calvin_config)
+    raise EnvError(f"unknown env {name!r}; choose from {', '.join(ENV_NAMES)}")

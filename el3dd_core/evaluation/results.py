@@ -1,0 +1,122 @@
+"""Evaluation results: the per-chain JSONL log (resumable, shardable) and CALVIN's summary.
+
+Each finished chain is appended to ``chains-<i>-of-<n>.jsonl`` as one line and flushed, so an
+interrupted evaluation loses at most the chains in flight. ``eval_config.json`` pins what the
+log was produced with; resuming or merging under a different configuration is refused rather
+than mixing results.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from el3dd_core.io import write_json
+from el3dd_core.tasks.symbolic import TASK_NAMES
+
+
+class ResultsError(ValueError):
+    pass
+
+
+def chains_file(out: Path, shard: tuple[int, int]) -> Path:
+    return Path(out) / f"chains-{shard[0]}-of-{shard[1]}.jsonl"
+
+
+def read_chains(path: Path) -> list[dict]:
+    """Finished chains of one log; a torn last line (the process died mid-write) is dropped."""
+    if not path.exists():
+        return []
+    records, lines = [], path.read_text().split("\n")
+    for n, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if n >= len(lines) - 2:  # the last line: torn write
+                break
+            raise ResultsError(f"{path}:{n + 1}: not a JSON line") from None
+    return records
+
+
+class ChainLog:
+    """Append-only JSONL of finished chains."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.done = {r["index"]: r for r in read_chains(self.path)}
+        if self.path.exists():  # rewrite without a torn tail before appending
+            tmp = self.path.with_suffix(".jsonl.tmp")
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in self.done.values()))
+            os.replace(tmp, self.path)
+
+    def append(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.done[record["index"]] = record
+
+
+def summarize(records: list[dict], config: dict) -> dict:
+    """CALVIN's numbers: success rate of 1..5 subtasks in a row, average length, per-task counts."""
+    n = len(records)
+    lengths = [r["success"] for r in records]
+    per_task = {t: {"success": 0, "total": 0} for t in TASK_NAMES}
+    for r in records:
+        for s in r["subtasks"]:
+            per_task[s["task"]]["total"] += 1
+            per_task[s["task"]]["success"] += int(s["success"])
+    return {
+        "chains": n,
+        "success_rates": [sum(l >= k for l in lengths) / n if n else 0.0 for k in range(1, 6)],
+        "avg_len": sum(lengths) / n if n else 0.0,
+        "per_task": {t: c for t, c in per_task.items() if c["total"]},
+        "errors": sum(r.get("error") is not None for r in records),
+        "env_steps": sum(r.get("env_steps", 0) for r in records),
+        "chain_seconds": sum(r.get("seconds", 0.0) for r in records),
+        "config": config,
+    }
+
+
+def check_config(out: Path, config: dict) -> None:
+    """Pin the configuration of ``out``; a different one is refused (shards may differ in shard only)."""
+    path = Path(out) / "eval_config.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
+        if diff:
+            raise ResultsError(f"{out}: holds an evaluation with a different {', '.join(diff)}; "
+                               "use another --out or the same settings")
+    else:
+        write_json(path, config)
+
+
+def merge(dirs: list[Path], out: Path) -> dict:
+    """Merge the shard logs of one evaluation (any number of folders) into ``out/results.json``."""
+    configs, records = [], {}
+    for d in dirs:
+        d = Path(d)
+        cfg_path = d / "eval_config.json"
+        if not cfg_path.exists():
+            raise ResultsError(f"{d}: no eval_config.json (not an el3dd evaluation folder)")
+        cfg = json.loads(cfg_path.read_text())
+        configs.append((d, cfg))
+        for f in sorted(d.glob("chains-*-of-*.jsonl")):
+            for r in read_chains(f):
+                records.setdefault(r["index"], r)
+    base = {k: v for k, v in configs[0][1].items() if k != "shard"}
+    for d, cfg in configs[1:]:
+        other = {k: v for k, v in cfg.items() if k != "shard"}
+        if other != base:
+            diff = sorted(k for k in set(base) | set(other) if base.get(k) != other.get(k))
+            raise ResultsError(f"{d}: evaluated with a different {', '.join(diff)} than {configs[0][0]}")
+    missing = sorted(set(range(base["chains"])) - set(records))
+    if missing:
+        raise ResultsError(f"{len(missing)} of {base['chains']} chains have no result yet (first: {missing[0]}); "
+                           "finish every shard before merging")
+    summary = summarize([records[i] for i in sorted(records)], base)
+    write_json(Path(out) / "results.json", summary)
+    return summary

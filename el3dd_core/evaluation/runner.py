@@ -1,0 +1,222 @@
+"""``el3dd evaluate``: CALVIN chains over W worker processes, sharded, resumable.
+
+Chain i always runs with the same seeds in a fresh (desk) world, so results do not depend on the
+worker count, the shard split or on resuming. Workers each own a simulator and a loaded agent;
+a Python error inside a chain fails that chain with its reason, and a worker process that dies
+is replaced, its chain retried once and then marked failed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+from el3dd_core.evaluation.results import ChainLog, chains_file, check_config, summarize
+from el3dd_core.io import write_json
+
+
+@dataclass
+class EvalConfig:
+    """policy: a policy folder, or expert | random | zero.
+    env: desk | calvin. calvin_config: a CALVIN dataset split (its .hydra/merged_config.yaml) or None
+        for calvin_env's own config.
+    chains: CALVIN's first-N protocol chains (CALVIN's generator: 1000 is the benchmark).
+    step_budget: env steps per subtask (CALVIN: 360; the 3DDA reference code allowed 1140).
+    replan_every: steps of a predicted plan executed before planning again (None: the whole plan).
+    inference_steps: denoising steps at inference (None: the policy's own).
+    shard: (i, n): this process evaluates chains i, i+n, i+2n, ...
+    record: chain indices whose every step is recorded for ``el3dd visualize``.
+    """
+
+    policy: str
+    env: str = "desk"
+    calvin_config: str | None = None
+    chains: int = 1000
+    step_budget: int = 360
+    replan_every: int | None = None
+    inference_steps: int | None = None
+    seed: int = 0
+    shard: tuple[int, int] = (0, 1)
+    record: tuple[int, ...] = ()
+
+    def __post_init__(self):
+        from el3dd_core.evaluation.envs import ENV_NAMES, EnvError
+
+        if self.env not in ENV_NAMES:
+            raise EnvError(f"unknown env {self.env!r}; choose from {', '.join(ENV_NAMES)}")
+        if not 1 <= self.chains <= 1000:
+            raise ValueError(f"chains must be in 1..1000 (CALVIN's protocol), got {self.chains}")
+        if self.step_budget < 1:
+            raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
+        i, n = self.shard
+        if not (n >= 1 and 0 <= i < n):
+            raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+        bad = [r for r in self.record if not 0 <= r < self.chains]
+        if bad:
+            raise ValueError(f"recorded chain(s) {bad} outside 0..{self.chains - 1}")
+
+    def pinned(self) -> dict:
+        """What must match to resume or merge: everything that changes a chain's result."""
+        d = asdict(self)
+        d.pop("record")
+        d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
+        d["shard"] = list(self.shard)
+        return d
+
+
+def cached_chains(n: int) -> list[tuple[dict, tuple]]:
+    """CALVIN's chains (about 40 s to draw 1000), kept in ~/.cache/el3dd after the first time."""
+    from el3dd_core.tasks.symbolic import evaluation_chains
+
+    cache = Path(os.environ.get("EL3DD_CACHE", Path.home() / ".cache" / "el3dd")) / f"calvin_chains_{n}.json"
+    try:
+        data = json.loads(cache.read_text())
+        return [(s, tuple(c)) for s, c in data]
+    except (OSError, ValueError):
+        pass
+    chains = evaluation_chains(n)
+    try:
+        write_json(cache, [[s, list(c)] for s, c in chains])
+    except OSError:
+        pass
+    return chains
+
+
+# ----------------------------------------------------------------------------- worker side
+_WORKER: dict = {}
+
+
+def _init_worker(cfg: EvalConfig, threads: int) -> None:
+    import torch
+
+    from el3dd_core.evaluation.agents import make_agent
+    from el3dd_core.evaluation.envs import make_env
+    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS
+
+    torch.set_num_threads(threads)
+    env = make_env(cfg.env, cfg.calvin_config)
+    _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps),
+                   instructions=dict(EVAL_INSTRUCTIONS))
+
+
+def _run_one(index: int, state: dict, chain: tuple, record_path: str | None) -> dict:
+    from el3dd_core.evaluation.rollout import ChainRecorder, run_chain
+
+    w = _WORKER
+    recorder = ChainRecorder() if record_path else None
+    result = run_chain(w["env"], w["agent"], index, state, chain, w["instructions"], w["cfg"].step_budget,
+                       w["cfg"].seed, recorder)
+    if recorder is not None and recorder.frames:
+        recorder.write(Path(record_path), result, w["instructions"])
+    return result
+
+
+# ----------------------------------------------------------------------------- parent side
+def check_agent(cfg: EvalConfig) -> None:
+    """Fail fast in the parent on a bad policy or simulator, before any worker starts."""
+    from el3dd_core.evaluation.agents import AgentError, ExpertAgent, resolve_policy_path
+    from el3dd_core.evaluation.envs import DeskEvalEnv
+
+    if cfg.policy == "expert" and cfg.env != "desk":
+        ExpertAgent(object())  # raises the explanatory error
+    if cfg.env == "calvin":
+        from el3dd_core.evaluation.calvin_adapter import require_calvin_env
+
+        require_calvin_env()
+    if cfg.policy not in ("expert", "random", "zero"):
+        from el3dd_core.evaluation.agents import PolicyAgent
+        from el3dd_core.policy.modeling import CheckpointError
+
+        try:
+            PolicyAgent(resolve_policy_path(cfg.policy), ("static", "gripper") if cfg.env == "calvin" else DeskEvalEnv.cameras,
+                        cfg.replan_every, cfg.inference_steps)
+        except CheckpointError as e:
+            raise AgentError(str(e)) from None
+
+
+def evaluate(cfg: EvalConfig, out: str | Path, workers: int = 1,
+             on_chain: Callable[[dict, dict], None] | None = None, on_start: Callable[[int, int], None] | None = None) -> dict:
+    """Run (or resume) this shard's chains; writes the JSONL log and ``results-<i>-of-<n>.json``
+    (``results.json`` too when unsharded). Returns the summary."""
+    out = Path(out)
+    check_agent(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    check_config(out, cfg.pinned())
+    all_chains = cached_chains(cfg.chains)
+    i, n = cfg.shard
+    mine = list(range(i, cfg.chains, n))
+    log = ChainLog(chains_file(out, cfg.shard))
+    todo = [k for k in mine if k not in log.done]
+    if on_start is not None:
+        on_start(len(mine), len(mine) - len(todo))
+    for k in mine:
+        if k in log.done and on_chain is not None:
+            on_chain(log.done[k], {"resumed": True})
+    record_dir = out / "recordings"
+    threads = max(1, (os.cpu_count() or 1) // max(1, workers))
+
+    def record_path(k: int) -> str | None:
+        return str(record_dir / f"chain_{k:04d}.h5") if k in cfg.record else None
+
+    if workers <= 1:
+        _init_worker(cfg, threads)
+        try:
+            for k in todo:
+                state, chain = all_chains[k]
+                result = _run_one(k, state, chain, record_path(k))
+                log.append(result)
+                if on_chain is not None:
+                    on_chain(result, {})
+        finally:
+            _WORKER["env"].close()
+    else:
+        _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chain)
+
+    summary = summarize([log.done[k] for k in mine if k in log.done], cfg.pinned())
+    write_json(out / f"results-{i}-of-{n}.json", summary)
+    if n == 1:
+        write_json(out / "results.json", summary)
+    return summary
+
+
+def _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chain) -> None:
+    """Run ``todo`` over a process pool. When a worker process dies, the chains that were in
+    flight are re-run one by one in a pool of their own: the one that kills its worker alone is
+    marked failed, the innocent ones get their normal result."""
+
+    def finish(result: dict) -> None:
+        log.append(result)
+        if on_chain is not None:
+            on_chain(result, {})
+
+    def drain(queue: list[int], n: int) -> list[int]:
+        """Run the queue; -> the chains in flight if a worker died (the rest stay queued)."""
+        running = {}
+        with ProcessPoolExecutor(n, initializer=_init_worker, initargs=(cfg, threads)) as pool:
+            try:
+                while queue or running:
+                    while queue and len(running) < n:
+                        k = queue.pop()
+                        running[pool.submit(_run_one, k, *all_chains[k], record_path(k))] = k
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        result = fut.result()  # raises BrokenProcessPool; fut stays in running
+                        running.pop(fut)
+                        finish(result)
+            except BrokenProcessPool:
+                pool.shutdown(wait=True, cancel_futures=True)
+                return list(running.values())
+        return []
+
+    queue = list(reversed(todo))
+    while queue:
+        for k in drain(queue, workers):
+            if drain([k], 1):
+                state, chain = all_chains[k]
+                finish({"index": k, "initial_state": state, "chain": list(chain), "success": 0, "subtasks": [],
+                        "error": "the worker process died during this chain", "env_steps": 0, "seconds": 0.0})

@@ -1,0 +1,203 @@
+"""CALVIN-protocol evaluation on the desk: reference agents, a trained policy, resume, workers, shards."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from el3dd_cli.main import app
+from el3dd_core.evaluation import runner
+from el3dd_core.evaluation.agents import AgentError, PolicyAgent, RandomAgent
+from el3dd_core.evaluation.envs import DeskEvalEnv, EnvError
+from el3dd_core.evaluation.results import ResultsError, merge, read_chains, summarize
+from el3dd_core.evaluation.rollout import run_chain
+from el3dd_core.evaluation.runner import EvalConfig, evaluate
+from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS
+from el3dd_core.tasks.symbolic import evaluation_chains
+
+
+def _strip(records):
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in records]
+
+
+@pytest.fixture(autouse=True)
+def _chain_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("EL3DD_CACHE", str(tmp_path_factory.getbasetemp() / "el3dd-cache"))
+
+
+def test_expert_reaches_long_chains_and_summary_is_calvins(tmp_path):
+    s = evaluate(EvalConfig(policy="expert", chains=3), tmp_path)
+    assert s["avg_len"] >= 4.0 and s["errors"] == 0
+    rates = s["success_rates"]
+    assert all(a >= b for a, b in zip(rates, rates[1:]))
+    records = read_chains(tmp_path / "chains-0-of-1.jsonl")
+    assert [r["chain"] for r in records] == [list(c) for _, c in evaluation_chains(3)]
+    assert s["avg_len"] == pytest.approx(np.mean([r["success"] for r in records]))
+    assert json.loads((tmp_path / "results.json").read_text())["config"]["step_budget"] == 360
+
+
+def test_summary_counts():
+    recs = [{"success": 2, "subtasks": [{"task": "open_drawer", "success": True}, {"task": "turn_on_led", "success": True},
+                                        {"task": "stack_block", "success": False}]},
+            {"success": 0, "subtasks": [{"task": "open_drawer", "success": False}]}]
+    s = summarize(recs, {})
+    assert s["success_rates"] == [0.5, 0.5, 0.0, 0.0, 0.0] and s["avg_len"] == 1.0
+    assert s["per_task"]["open_drawer"] == {"success": 1, "total": 2}
+
+
+def test_results_do_not_depend_on_worker_count(tmp_path):
+    one = evaluate(EvalConfig(policy="expert", chains=3, step_budget=120), tmp_path / "w1", workers=1)
+    two = evaluate(EvalConfig(policy="expert", chains=3, step_budget=120), tmp_path / "w2", workers=2)
+    a = sorted(read_chains(tmp_path / "w1" / "chains-0-of-1.jsonl"), key=lambda r: r["index"])
+    b = sorted(read_chains(tmp_path / "w2" / "chains-0-of-1.jsonl"), key=lambda r: r["index"])
+    assert _strip(a) == _strip(b) and one["avg_len"] == two["avg_len"]
+
+
+def test_resume_never_reruns_a_finished_chain(tmp_path):
+    cfg = EvalConfig(policy="random", chains=4, step_budget=20)
+    full = evaluate(cfg, tmp_path / "full")
+    out = tmp_path / "part"
+    evaluate(cfg, out)
+    log = out / "chains-0-of-1.jsonl"
+    lines = log.read_text().splitlines()
+    log.write_text(lines[0] + "\n" + lines[1][:17])  # one finished chain, one torn line
+    ran = []
+    resumed = evaluate(cfg, out, on_chain=lambda r, extra: ran.append((r["index"], bool(extra))))
+    assert ran == [(0, True), (1, False), (2, False), (3, False)]
+    assert _strip(read_chains(log)) == _strip(read_chains(tmp_path / "full" / "chains-0-of-1.jsonl"))
+    assert resumed["avg_len"] == full["avg_len"]
+    with pytest.raises(ResultsError, match="different step_budget"):
+        evaluate(EvalConfig(policy="random", chains=4, step_budget=21), out)
+
+
+def test_shards_merge_to_the_unsharded_result(tmp_path):
+    base = dict(policy="random", chains=5, step_budget=15)
+    whole = evaluate(EvalConfig(**base), tmp_path / "whole")
+    evaluate(EvalConfig(**base, shard=(0, 2)), tmp_path / "s0")
+    with pytest.raises(ResultsError, match="no result yet"):
+        merge([tmp_path / "s0"], tmp_path / "m")
+    evaluate(EvalConfig(**base, shard=(1, 2)), tmp_path / "s1")
+    merged = merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "m")
+    assert merged["success_rates"] == whole["success_rates"] and merged["per_task"] == whole["per_task"]
+    assert merged["env_steps"] == whole["env_steps"]
+    evaluate(EvalConfig(policy="zero", chains=5, step_budget=15, shard=(1, 2)), tmp_path / "z1")
+    with pytest.raises(ResultsError, match="different policy"):
+        merge([tmp_path / "s0", tmp_path / "z1"], tmp_path / "m2")
+
+
+def test_a_crashing_chain_fails_alone():
+    class Flaky(RandomAgent):
+        def act(self, observe):
+            raise RuntimeError("boom")
+
+    env = DeskEvalEnv()
+    state, chain = evaluation_chains(1)[0]
+    r = run_chain(env, Flaky(), 0, state, chain, EVAL_INSTRUCTIONS, 10)
+    env.close()
+    assert r["success"] == 0 and r["error"] == "RuntimeError: boom"
+
+
+def _die_on_chain_one(index, state, chain, record_path):
+    if index == 1:
+        os._exit(3)
+    return _real_run_one(index, state, chain, record_path)
+
+
+_real_run_one = runner._run_one
+
+
+def test_a_dying_worker_marks_its_chain_failed_and_the_rest_go_on(tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "_run_one", _die_on_chain_one)
+    s = evaluate(EvalConfig(policy="zero", chains=4, step_budget=5), tmp_path, workers=2)
+    recs = {r["index"]: r for r in read_chains(tmp_path / "chains-0-of-1.jsonl")}
+    assert sorted(recs) == [0, 1, 2, 3] and s["errors"] == 1
+    assert "worker process died" in recs[1]["error"] and recs[0]["error"] is None and recs[2]["error"] is None
+
+
+def test_policy_renders_only_when_it_plans(tiny_policy):
+    env = DeskEvalEnv()
+    agent = PolicyAgent(tiny_policy, env.cameras, replan_every=5)
+    calls = []
+    observe = env.observe
+
+    def counting(cameras=()):
+        calls.append(tuple(cameras))
+        return observe(cameras)
+
+    env.observe = counting
+    state, chain = evaluation_chains(1)[0]
+    r = run_chain(env, agent, 0, state, chain, EVAL_INSTRUCTIONS, 23)
+    env.close()
+    assert r["error"] is None and r["subtasks"][0]["steps"] == 23
+    assert calls == [("static", "gripper")] * 5 and agent.plans == 5  # steps 0, 5, 10, 15, 20
+    assert EVAL_INSTRUCTIONS[chain[0]] not in TRAIN_INSTRUCTIONS[chain[0]]
+
+
+def test_policy_evaluation_and_recording(tiny_policy, tmp_path):
+    import h5py
+
+    s = evaluate(EvalConfig(policy=str(tiny_policy), chains=2, step_budget=12, inference_steps=2, record=(1,)), tmp_path)
+    assert s["chains"] == 2 and s["errors"] == 0
+    with h5py.File(tmp_path / "recordings" / "chain_0001.h5", "r") as h:
+        assert h.attrs["format"] == "el3dd-eval-chain"
+        assert h["rgb_static"].shape == (13, 200, 200, 3) and h["depth_gripper"].shape == (13, 84, 84)
+        assert h["plans"].shape[1:] == (19, 4) and h["plan_frames"][0] == 0
+
+
+def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_policy / "final", bad)
+    proc = json.loads((bad / "processor.json").read_text())
+    proc["cameras"] = ["static", "tactile"]
+    (bad / "processor.json").write_text(json.dumps(proc))
+    with pytest.raises(AgentError, match="tactile"):
+        PolicyAgent(bad, DeskEvalEnv.cameras)
+    proc["cameras"], proc["camera_shapes"] = ["static", "gripper"], {"static": [128, 128], "gripper": [84, 84]}
+    (bad / "processor.json").write_text(json.dumps(proc))
+    r = evaluate(EvalConfig(policy=str(bad), chains=1, step_budget=3), tmp_path / "e")
+    assert r["errors"] == 1 and "128x128" in read_chains(tmp_path / "e" / "chains-0-of-1.jsonl")[0]["error"]
+
+
+@pytest.mark.parametrize("args,problem", [
+    (["nowhere"], "no such file"),
+    (["{empty}"], "holds no el3dd policy"),
+    (["random", "--env", "gazebo"], "unknown env"),
+    (["expert", "--env", "calvin"], "desk only"),
+    (["random", "--chains", "0"], "chains must be"),
+    (["random", "--shard", "2/2"], "shard must be"),
+    (["random", "--shard", "x"], "--shard must look like"),
+])
+def test_cli_bad_input(tmp_path, args, problem):
+    (tmp_path / "empty").mkdir()
+    args = [a.replace("{empty}", str(tmp_path / "empty")) for a in args]
+    res = CliRunner().invoke(app, ["evaluate", *args, "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1, res.output
+    assert problem in res.output and "Traceback" not in res.output
+
+
+def test_calvin_env_absent_names_what_to_install():
+    pytest.importorskip("pybullet")
+    try:
+        import calvin_env  # noqa: F401
+
+        pytest.skip("calvin_env is installed here")
+    except ImportError:
+        pass
+    from el3dd_core.evaluation.envs import make_env
+
+    with pytest.raises(EnvError, match="pip install"):
+        make_env("calvin")
+
+
+def test_cli_runs_and_merges(tmp_path):
+    r = CliRunner()
+    for i in range(2):
+        res = r.invoke(app, ["evaluate", "zero", "--chains", "2", "--step-budget", "3", "--shard", f"{i}/2",
+                             "--out", str(tmp_path / f"s{i}")])
+        assert res.exit_code == 0, res.output
+    res = r.invoke(app, ["merge-eval", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(tmp_path / "m")])
+    assert res.exit_code == 0 and "Avg. Len." in res.output
+    assert json.loads((tmp_path / "m" / "results.json").read_text())["chains"] == 2
