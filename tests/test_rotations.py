@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import pybullet as pb
 import torch
 from scipy.spatial.transform import Rotation
@@ -46,3 +47,15 @@ def test_6d_torch_matches_numpy_and_orthonormalises():
 
 def test_wrap_angle():
     np.testing.assert_allclose(R.wrap_angle(np.array([np.pi + 0.1, -np.pi - 0.1, 0.3])), [-np.pi + 0.1, np.pi - 0.1, 0.3])
+
+
+@pytest.mark.parametrize("sixd", [[-1, -1, -1, 1, 1, 1], [1, 1, 1, 2, 2, 2], [0, 0, 0, 0, 1, 0], [0, 0, 1, 0, 0, 0],
+                                  [0.3, 0, 0, 0.3 + 1e-12, 0, 0]])
+def test_degenerate_6d_still_gives_a_rotation(sixd):
+    """Bug: a clipped diffusion sample (-1,-1,-1, 1,1,1) gave a singular matrix and crashed inference."""
+    import torch
+
+    from el3dd_core.geometry.rotations import sixd_to_matrix
+
+    for m in (sixd_to_matrix(np.array(sixd, dtype=float)), sixd_to_matrix(torch.tensor(sixd, dtype=torch.float64)).numpy()):
+        assert np.allclose(m @ m.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(m), 1.0)

@@ -44,19 +44,36 @@ def matrix_to_6d(matrix):
 
 
 def sixd_to_matrix(sixd):
-    """(..., 6) -> (..., 3, 3) by Gram-Schmidt; the input need not be orthonormal."""
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt; the input need not be orthonormal.
+
+    Degenerate inputs (a zero first column, or columns (anti)parallel: a clipped diffusion
+    sample can be exactly (-1,-1,-1, 1,1,1)) still give a rotation: the missing direction is
+    taken from the world axis least aligned with the first column, instead of amplifying
+    rounding noise into a non-orthogonal matrix.
+    """
     if isinstance(sixd, np.ndarray):
         a, b = sixd[..., 0:3], sixd[..., 3:6]
-        x = a / np.linalg.norm(a, axis=-1, keepdims=True)
-        b = b - np.sum(x * b, axis=-1, keepdims=True) * x
-        y = b / np.linalg.norm(b, axis=-1, keepdims=True)
+        na = np.linalg.norm(a, axis=-1, keepdims=True)
+        x = np.where(na > 1e-9, a / np.maximum(na, 1e-300), np.array([1.0, 0.0, 0.0]))
+        r = b - np.sum(x * b, axis=-1, keepdims=True) * x
+        nr = np.linalg.norm(r, axis=-1, keepdims=True)
+        axis = np.eye(3)[np.argmin(np.abs(x), axis=-1)]
+        fallback = axis - np.sum(x * axis, axis=-1, keepdims=True) * x
+        bad = nr <= 1e-6 * np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-300)
+        r = np.where(bad, fallback, r)
+        y = r / np.linalg.norm(r, axis=-1, keepdims=True)
         z = np.cross(x, y)
         return np.stack([x, y, z], axis=-1)
     import torch
 
     a, b = sixd[..., 0:3], sixd[..., 3:6]
-    x = torch.nn.functional.normalize(a, dim=-1)
-    y = torch.nn.functional.normalize(b - (x * b).sum(-1, keepdim=True) * x, dim=-1)
+    na = a.norm(dim=-1, keepdim=True)
+    x = torch.where(na > 1e-9, a / na.clamp_min(1e-30), a.new_tensor([1.0, 0.0, 0.0]))
+    r = b - (x * b).sum(-1, keepdim=True) * x
+    axis = torch.eye(3, dtype=a.dtype, device=a.device)[x.abs().argmin(-1)]
+    fallback = axis - (x * axis).sum(-1, keepdim=True) * x
+    bad = r.norm(dim=-1, keepdim=True) <= 1e-6 * b.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    y = torch.nn.functional.normalize(torch.where(bad, fallback, r), dim=-1)
     z = torch.cross(x, y, dim=-1)
     return torch.stack([x, y, z], dim=-1)
 
