@@ -174,10 +174,12 @@ def train_ldm(
     console.print(f"trained {result['step']} steps -> {out / 'final'}" + (f" (val {last})" if last else ""), soft_wrap=True)
 
 
-from el3dd_cli.evaluate import evaluate, merge_eval  # noqa: E402  (commands register on import)
+from el3dd_cli.evaluate import evaluate, merge_eval  # noqa: E402  (commands register below)
+from el3dd_cli.visualize import visualize  # noqa: E402
 
 app.command("evaluate")(evaluate)
 app.command("merge-eval")(merge_eval)
+app.command("visualize")(visualize)
 
 
 def main() -> None:  # pragma: no cover - console entry point

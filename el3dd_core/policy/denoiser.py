@@ -48,7 +48,7 @@ class TrajectoryDenoiser(nn.Module):
         gather = idx.unsqueeze(-1)
         fps = torch.gather(scene, 1, gather.expand(-1, -1, scene.shape[-1]))
         fps_pos = torch.gather(scene_pos, 1, gather.expand(-1, -1, 3))
-        ctx = {"scene": scene, "scene_rot": scene_rot, "proprio": proprio, "fps": fps, "fps_rot": rot(fps_pos)}
+        ctx = {"scene": scene, "scene_rot": scene_rot, "proprio": proprio, "fps": fps, "fps_rot": rot(fps_pos), "fps_pos": fps_pos}
         ctx["scene_kv"] = [layer.context_kv(scene, scene_rot) for layer in self.scene_cross]
         if lang is not None:
             lang_layers = [self.lang_cross, *self.self_lang, self.pos_lang, self.rot_lang]

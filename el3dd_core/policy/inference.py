@@ -80,14 +80,21 @@ class Policy:
 
     @torch.inference_mode()
     def predict(self, observation: dict, instruction: str, generator: torch.Generator | None = None,
-                steps: int | None = None) -> dict[str, np.ndarray]:
-        """-> xyz (P, 3), euler (P, 3), quat_xyzw (P, 4), gripper (P,) in {-1, 1}: absolute poses."""
+                steps: int | None = None, trace: dict | None = None) -> dict[str, np.ndarray]:
+        """-> xyz (P, 3), euler (P, 3), quat_xyzw (P, 4), gripper (P,) in {-1, 1}: absolute poses.
+
+        ``trace``: filled with ``denoising`` (one (P, 3) world xyz and (P,) open probability per
+        step, noise first) and ``fps_xyz`` (world positions of the scene tokens FPS kept)."""
         robot_obs = np.asarray(observation["robot_obs"], dtype=np.float64)
         rgb, pcd = self._camera_inputs(observation)
         grip = np.concatenate([robot_obs[:3], euler_to_6d(robot_obs[3:6]), [float(robot_obs[14] > 0)]])
         text, mask = self._text(instruction)
         inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip).float()[None, None], text, mask, rgb)
-        out = self.model.sample(inputs, generator, steps)
+        raw = {} if trace is not None else None
+        out = self.model.sample(inputs, generator, steps, raw)
+        if trace is not None:
+            trace["denoising"] = [(xyz[0].double().numpy() + robot_obs[:3], p[0].numpy()) for xyz, p in raw["steps"]]
+            trace["fps_xyz"] = raw["fps_xyz"][0].double().numpy() + robot_obs[:3]
         xyz = out["xyz"][0].double().numpy() + robot_obs[:3]
         rel = matrix_to_euler(sixd_to_matrix(out["rotation_6d"][0].double().numpy()))
         euler = (rel + robot_obs[3:6] + np.pi) % (2 * np.pi) - np.pi  # 3DDA: Euler deltas added back

@@ -95,11 +95,14 @@ class DiffuserActor(nn.Module):
 
     # ------------------------------------------------------------ inference
     @torch.inference_mode()
-    def sample(self, inputs: dict, generator: torch.Generator | None = None, steps: int | None = None) -> dict:
+    def sample(self, inputs: dict, generator: torch.Generator | None = None, steps: int | None = None,
+               trace: dict | None = None) -> dict:
         """Denoise from Gaussian noise; returns relative xyz (metres), 6D rotation, open probability.
 
         The scene encoder and everything fixed across steps (scene rotary terms, proprio, FPS) run
-        once; each step runs the denoiser only.
+        once; each step runs the denoiser only. ``trace`` (a dict) receives what a viewer shows:
+        ``fps_xyz`` (the scene tokens farthest point sampling kept, relative metres) and
+        ``steps``, the relative xyz and open probability after every denoising step.
         """
         ctx, lang, mask = self.encode(inputs)
         b = inputs["pcd"].shape[0]
@@ -114,6 +117,10 @@ class DiffuserActor(nn.Module):
             eps_pos, eps_rot, open_logits = self.denoiser(x, tt, ctx, lang, mask)
             x = torch.cat([self.pos_scheduler.step(eps_pos, int(t), x[..., :3], generator),
                            self.rot_scheduler.step(eps_rot, int(t), x[..., 3:], generator)], -1)
+            if trace is not None:
+                trace.setdefault("steps", []).append((self.unnormalize_pos(x[..., :3]), torch.sigmoid(open_logits)[..., 0]))
+        if trace is not None:
+            trace["fps_xyz"] = self.unnormalize_pos(ctx["fps_pos"])
         return {"xyz": self.unnormalize_pos(x[..., :3]), "rotation_6d": x[..., 3:], "open": torch.sigmoid(open_logits)[..., 0]}
 
     # ------------------------------------------------------------ checkpoints

@@ -1,0 +1,1 @@
+"""Visualisation: episodes, point clouds, plans and denoising in Rerun."""
