@@ -70,8 +70,10 @@ def preprocess(
     clip_model: str = typer.Option("ViT-B-32", "--clip-model", help="open_clip model name for the CLIP text tokens."),
     clip_weights: str = typer.Option("openai", "--clip-weights", help="open_clip pretrained tag, a local file, or 'random'."),
     feature_cache: str = typer.Option("none", "--feature-cache",
-                                      help="Cache a frozen CLIP ResNet's features (e.g. RN50) per sample; 'none' to skip."),
-    feature_weights: str = typer.Option("openai", "--feature-weights", help="Weights of that backbone: tag, file or 'random'."),
+                                      help="Cache a frozen backbone's features per sample: a CLIP ResNet (e.g. RN50), lseg, or none."),
+    feature_weights: str = typer.Option("openai", "--feature-weights",
+                                        help="Weights of that backbone: open_clip tag or file; for lseg the checkpoint; or 'random'."),
+    lseg_size: str = typer.Option("full", "--lseg-size", help="With --feature-cache lseg: full (the checkpoint's) or tiny."),
 ) -> None:
     """Convert CALVIN-format data into h5 episodes with targets, camera parameters and instruction embeddings."""
     from el3dd_core.data.calvin_split import DataError, read_segments, resolve_split
@@ -95,9 +97,17 @@ def preprocess(
                 encoders.append(ClipTextEncoder(clip_model, None if clip_weights == "random" else clip_weights))
         trunk = None
         if feature_cache != "none":
-            from el3dd_core.encoders.image import ClipResNetTrunk
+            weights = None if feature_weights == "random" else feature_weights
+            if feature_cache == "lseg":
+                from el3dd_core.encoders.lseg import LSegTrunk
 
-            trunk = ClipResNetTrunk(feature_cache, None if feature_weights == "random" else feature_weights)
+                if weights == "openai":
+                    fail("--feature-cache lseg: give the LSeg checkpoint with --feature-weights (or 'random')")
+                trunk = LSegTrunk(weights, lseg_size)
+            else:
+                from el3dd_core.encoders.image import ClipResNetTrunk
+
+                trunk = ClipResNetTrunk(feature_cache, weights)
     except (DataError, EncoderError) as e:
         fail(str(e))
     with progress_bar() as progress:
@@ -115,7 +125,9 @@ def preprocess(
             from el3dd_core.data.feature_cache import write_feature_cache
 
             cache_bar = progress.add_task("features", total=meta["segments"], info=trunk.backbone_id)
-            run_stage(progress, lambda: write_feature_cache(out, trunk, on_file=lambda _: progress.update(cache_bar, advance=1)),
+            levels = trunk.LEVELS if feature_cache == "lseg" else ("res3", "res4", "res5")
+            run_stage(progress, lambda: write_feature_cache(out, trunk, levels=levels,
+                                                            on_file=lambda _: progress.update(cache_bar, advance=1)),
                       (DataError,), "feature files", out)
     for b in meta["bad_segments"]:
         console.print(f"skipped: {b['problem']}", highlight=False, soft_wrap=True)
@@ -127,8 +139,12 @@ def preprocess(
 def train_ldm(
     data: Path = typer.Argument(..., help="A preprocessed dataset (el3dd preprocess output)."),
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, final policy, logs."),
-    diffusion: str = typer.Option("action", "--diffusion", help="'action' (3DDA). Latent diffusion is not built yet."),
-    components: str = typer.Option("none", "--components", help="'none'. The lseg/sbert components are not built yet."),
+    vae: Path = typer.Option(None, "--vae", help="A train-vae folder: diffusion runs in its latent space (EL3DD)."),
+    diffusion: str = typer.Option(None, "--diffusion", help="'latent' (default with --vae) or 'action' (3DDA, default without)."),
+    components: str = typer.Option("none", "--components", help="Comma list of lseg, sbert; or none."),
+    sbert_combine: str = typer.Option("concat", "--sbert-combine",
+                                      help="How S-BERT joins the text tokens: concat (broadcast + concatenate) or token."),
+    sbert_embedding: str = typer.Option(None, "--sbert-embedding", help="S-BERT embedding name in the dataset (default: the first)."),
     preset_name: str = typer.Option("desk-cpu", "--preset", help="Policy size preset: desk-cpu or 3dda-calvin."),
     steps: int = typer.Option(1000, "--steps"),
     batch_size: int = typer.Option(8, "--batch-size", help="Global batch (split over torchrun processes)."),
@@ -137,26 +153,42 @@ def train_ldm(
     checkpoint_every: int = typer.Option(250, "--checkpoint-every"),
     val_every: int = typer.Option(250, "--val-every"),
     seed: int = typer.Option(0, "--seed"),
-    text_embedding: str = typer.Option(None, "--text-embedding", help="Embedding name in the dataset (default: the first)."),
-    backbone_weights: str = typer.Option(None, "--backbone-weights", help="CLIP trunk weights: openai, a file, or random."),
+    text_embedding: str = typer.Option(None, "--text-embedding", help="Text-token embedding name (default: the first CLIP one)."),
+    backbone_weights: str = typer.Option(None, "--backbone-weights",
+                                         help="Frozen trunk weights: CLIP tag or file; with lseg the LSeg checkpoint; or random."),
+    lseg_size: str = typer.Option("full", "--lseg-size", help="With --components lseg: full (the checkpoint's sizes) or tiny."),
+    feature_cache: str = typer.Option(None, "--feature-cache", help="Read the frozen trunk's features from this cache id."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
-    """Train the 3D Diffuser Actor baseline (action-space diffusion); launch with torchrun for data parallel."""
+    """Train a policy: the 3DDA baseline (action diffusion) or EL3DD (latent diffusion, sbert); torchrun for data parallel."""
     from el3dd_core.data.calvin_split import DataError
     from el3dd_core.encoders.text import EncoderError
     from el3dd_core.policy.configuration import preset
     from el3dd_core.training.train_policy import TrainConfig, train
+    from el3dd_core.vae.modeling import VAECheckpointError
 
-    if diffusion != "action":
-        fail(f"--diffusion {diffusion!r}: only 'action' exists so far (latent diffusion is not built yet)")
-    if components != "none":
-        fail(f"--components {components!r}: only 'none' exists so far (lseg and sbert are not built yet)")
+    diffusion = diffusion or ("latent" if vae is not None else "action")
+    if diffusion not in ("action", "latent"):
+        fail(f"--diffusion must be 'action' or 'latent', got {diffusion!r}")
+    if diffusion == "latent" and vae is None:
+        fail("--diffusion latent needs --vae (train one with el3dd train-vae)")
+    if diffusion == "action" and vae is not None:
+        fail("--vae is for latent diffusion; drop --diffusion action or --vae")
+    comps = () if components == "none" else tuple(c.strip() for c in components.split(",") if c.strip())
+    if "lseg" in comps and backbone_weights is None:
+        fail("--components lseg needs --backbone-weights: the LSeg checkpoint (demo_e200.ckpt) or 'random'")
     try:
         cfg = TrainConfig(preset=preset_name, steps=steps, batch_size=batch_size, lr=lr, ema_decay=ema,
-                          checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding)
+                          checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding,
+                          components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
+                          feature_cache=feature_cache)
         pcfg = preset(preset_name)
+        pcfg.sbert_combine = sbert_combine
+        if "lseg" in comps:
+            pcfg.backbone, pcfg.lseg_size = "lseg", lseg_size
         if backbone_weights is not None:
             pcfg.backbone_weights = backbone_weights
+        pcfg.__post_init__()
     except ValueError as e:
         fail(str(e))
     with progress_bar() as progress:
@@ -169,9 +201,55 @@ def train_ldm(
             progress.update(bar, completed=step, info=info)
 
         result = run_stage(progress, lambda: train(data, out, cfg, resume=resume, on_step=on_step, policy_config=pcfg),
-                           (DataError, EncoderError, ValueError), "checkpoints", out)
+                           (DataError, EncoderError, VAECheckpointError, ValueError), "checkpoints", out)
     last = result["history"][-1] if result["history"] else {}
     console.print(f"trained {result['step']} steps -> {out / 'final'}" + (f" (val {last})" if last else ""), soft_wrap=True)
+
+
+@app.command("train-vae")
+def train_vae(
+    data: Path = typer.Argument(..., help="A preprocessed dataset (el3dd preprocess output)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoints and the final VAE."),
+    steps: int = typer.Option(3000, "--steps"),
+    batch_size: int = typer.Option(64, "--batch-size"),
+    lr: float = typer.Option(1e-3, "--lr"),
+    latent_tokens: int = typer.Option(4, "--latent-tokens", help="Latent tokens per trajectory."),
+    latent_dim: int = typer.Option(8, "--latent-dim", help="Dimensions per latent token."),
+    width: int = typer.Option(128, "--width", help="Transformer width."),
+    layers: int = typer.Option(3, "--layers", help="Transformer layers of the encoder and of the decoder."),
+    kl_weight: float = typer.Option(1e-5, "--kl-weight", help="Weight of the KL term."),
+    checkpoint_every: int = typer.Option(500, "--checkpoint-every"),
+    val_every: int = typer.Option(500, "--val-every"),
+    seed: int = typer.Option(0, "--seed"),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
+) -> None:
+    """Train the trajectory VAE (19 poses + gripper states <-> latent) that latent diffusion runs in."""
+    from el3dd_core.data.calvin_split import DataError
+    from el3dd_core.training.train_vae import VAETrainConfig, train_vae as run_train_vae
+    from el3dd_core.vae.configuration import VAEConfig
+
+    try:
+        cfg = VAETrainConfig(steps=steps, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every,
+                             val_every=val_every, seed=seed)
+        vcfg = VAEConfig(latent_tokens=latent_tokens, latent_dim=latent_dim, width=width, num_layers=layers, kl_weight=kl_weight)
+    except ValueError as e:
+        fail(str(e))
+    with progress_bar() as progress:
+        bar = progress.add_task("train-vae", total=steps, info="")
+
+        def on_step(step: int, log: dict) -> None:
+            info = f"loss {log['loss']:.4f}"
+            if "val_pos_mm" in log:
+                info += f" | val {log['val_pos_mm']:.2f} mm {log['val_rot_deg']:.2f} deg grip {log['val_gripper_acc']:.3f}"
+            progress.update(bar, completed=step, info=info)
+
+        result = run_stage(progress, lambda: run_train_vae(data, out, cfg, vcfg, resume=resume, on_step=on_step),
+                           (DataError, ValueError), "checkpoints", out)
+    v = result["validation"]
+    val = (f"held-out reconstruction {v['val_pos_mm']:.2f} mm, {v['val_rot_deg']:.2f} deg, gripper {100 * v['val_gripper_acc']:.2f}%"
+           if v else "no held-out episodes")
+    console.print(f"trained {result['step']} steps, {val}, latent scale {result['scale_factor']:.3f} -> {out / 'final'}",
+                  soft_wrap=True)
 
 
 from el3dd_cli.evaluate import evaluate, merge_eval  # noqa: E402  (commands register below)

@@ -22,7 +22,7 @@ import numpy as np
 
 from el3dd_core.io import atomic_path, write_json
 from el3dd_core.tasks.instructions import TRAIN_INSTRUCTIONS
-from el3dd_core.tasks.symbolic import TASK_CATEGORIES, TASK_NAMES, initial_states, is_valid_chain, next_states, state_to_scene_obs
+from el3dd_core.tasks.symbolic import TASK_NAMES, initial_states, is_valid_chain, state_to_scene_obs
 
 FRAMES_PER_EPISODE = 2000  # > 5 subtasks x 360 steps
 MAX_EPISODES = 10_000_000 // FRAMES_PER_EPISODE - 1

@@ -16,12 +16,25 @@ CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
 class PolicyConfig:
     """Sizes and choices of the policy. Every field is saved in ``config.json`` beside the weights.
 
-    backbone: "clip_rn50" (frozen CLIP ResNet trunk + trainable FPN, stride-8 level) or "cnn"
-        (a small trainable CNN for training from scratch on a laptop).
-    backbone_model / backbone_weights: open_clip name and weights ("openai", a file, or "random").
+    backbone: "clip_rn50" (frozen CLIP ResNet trunk + trainable FPN, stride-8 level), "lseg"
+        (EL3DD: frozen LSeg per-pixel features average-pooled to the stride-8 grid, then a
+        trainable 1x1 projection) or "cnn" (a small trainable CNN for training from scratch).
+    backbone_model / backbone_weights: open_clip name and weights ("openai", a file, or "random");
+        for "lseg" the weights are the LSeg checkpoint file (demo_e200.ckpt) or "random".
+    lseg_size: "full" (the released checkpoint's sizes) or "tiny" (tests, laptops).
     image_size: square input side after the crop (160 = CALVIN's 200 cropped to 20:180).
     fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
     position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
+    sbert_dim: width of the pooled S-BERT vector (0 = no ``sbert`` component).
+    sbert_combine: "concat" (the vector broadcast to every text token and concatenated along the
+        feature axis, then projected: our reading of the paper) or "token" (projected and appended
+        as one extra language token).
+    diffusion: "action" (3DDA: denoise poses) or "latent" (EL3DD: denoise trajectory-VAE latents).
+    vae: the trajectory VAE's config (a dict) when diffusion is "latent"; its frozen weights are
+        stored inside this policy's checkpoint.
+    latent_position: where latent tokens sit for the rotary relative attention (they have no
+        xyz of their own): "gripper" (the current gripper) or "center" (the middle of
+        ``position_bounds``).
     """
 
     embedding_dim: int = 192
@@ -30,6 +43,7 @@ class PolicyConfig:
     backbone_model: str = "RN50"
     backbone_weights: str = "openai"
     cnn_width: int = 32
+    lseg_size: str = "full"
     image_size: int = 160
     num_cameras: int = 2
     text_dim: int = 512
@@ -46,6 +60,11 @@ class PolicyConfig:
     position_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(beta_schedule="scaled_linear"))
     rotation_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(beta_schedule="squaredcos_cap_v2"))
     inference_steps: int = 25
+    sbert_dim: int = 0
+    sbert_combine: str = "concat"
+    diffusion: str = "action"
+    vae: dict | None = None
+    latent_position: str = "gripper"
 
     def __post_init__(self):
         if isinstance(self.position_scheduler, dict):
@@ -53,8 +72,12 @@ class PolicyConfig:
         if isinstance(self.rotation_scheduler, dict):
             self.rotation_scheduler = SchedulerConfig(**self.rotation_scheduler)
         self.position_bounds = tuple(tuple(float(v) for v in b) for b in self.position_bounds)
-        if self.backbone not in ("clip_rn50", "cnn"):
-            raise ValueError(f"backbone must be 'clip_rn50' or 'cnn', got {self.backbone!r}")
+        if self.backbone not in ("clip_rn50", "cnn", "lseg"):
+            raise ValueError(f"backbone must be 'clip_rn50', 'lseg' or 'cnn', got {self.backbone!r}")
+        if self.lseg_size not in ("full", "tiny"):
+            raise ValueError(f"lseg_size must be 'full' or 'tiny', got {self.lseg_size!r}")
+        if self.backbone == "lseg" and self.image_size % 32:
+            raise ValueError(f"the lseg backbone needs image_size a multiple of 32, got {self.image_size}")
         if self.embedding_dim % self.num_heads:
             raise ValueError(f"embedding_dim {self.embedding_dim} is not divisible by num_heads {self.num_heads}")
         if self.embedding_dim % 6:
@@ -66,6 +89,16 @@ class PolicyConfig:
         lo, hi = self.position_bounds
         if any(a >= b for a, b in zip(lo, hi)):
             raise ValueError(f"position_bounds min must be below max, got {self.position_bounds}")
+        if self.sbert_combine not in ("concat", "token"):
+            raise ValueError(f"sbert_combine must be 'concat' or 'token', got {self.sbert_combine!r}")
+        if self.sbert_dim < 0:
+            raise ValueError("sbert_dim must be >= 0")
+        if self.diffusion not in ("action", "latent"):
+            raise ValueError(f"diffusion must be 'action' or 'latent', got {self.diffusion!r}")
+        if (self.diffusion == "latent") != (self.vae is not None):
+            raise ValueError("latent diffusion needs the VAE's config (and action diffusion none)")
+        if self.latent_position not in ("gripper", "center"):
+            raise ValueError(f"latent_position must be 'gripper' or 'center', got {self.latent_position!r}")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:
             raise ValueError("inference_steps must be in 1..num_train_timesteps")
 

@@ -16,7 +16,9 @@ class TrajectoryDenoiser(nn.Module):
         super().__init__()
         d, h = cfg.embedding_dim, cfg.num_heads
         self.cfg = cfg
-        self.traj_in = nn.Linear(3 + cfg.rotation_dim, d)
+        self.latent = cfg.diffusion == "latent"
+        latent_dim = cfg.vae["latent_dim"] if self.latent else 0
+        self.traj_in = nn.Linear(latent_dim if self.latent else 3 + cfg.rotation_dim, d)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
         self.proprio_query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.proprio_layers = nn.ModuleList(Block(d, h, conditioned=False) for _ in range(cfg.num_proprio_layers))
@@ -26,11 +28,15 @@ class TrajectoryDenoiser(nn.Module):
         self.self_attn = nn.ModuleList(Block(d, h) for _ in range(cfg.num_self_attn_layers))
         self.self_lang = nn.ModuleList(Block(d, h) for _ in range(cfg.num_self_attn_layers - 1))
         self.pos_branch = nn.ModuleList(Block(d, h) for _ in range(cfg.num_branch_layers))
-        self.rot_branch = nn.ModuleList(Block(d, h) for _ in range(cfg.num_branch_layers))
-        self.pos_lang, self.rot_lang = Block(d, h), Block(d, h)
-        self.pos_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 3))
-        self.open_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 1))
-        self.rot_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.rotation_dim))
+        self.pos_lang = Block(d, h)
+        if self.latent:  # one branch predicts the latent noise; the VAE decodes poses and gripper
+            self.latent_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, latent_dim))
+        else:
+            self.rot_branch = nn.ModuleList(Block(d, h) for _ in range(cfg.num_branch_layers))
+            self.rot_lang = Block(d, h)
+            self.pos_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 3))
+            self.open_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 1))
+            self.rot_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.rotation_dim))
         self.rotary = RotaryPositionEncoding3D(d)
 
     def prepare(self, scene, scene_pos, gripper_pos, lang=None):
@@ -49,19 +55,24 @@ class TrajectoryDenoiser(nn.Module):
         fps = torch.gather(scene, 1, gather.expand(-1, -1, scene.shape[-1]))
         fps_pos = torch.gather(scene_pos, 1, gather.expand(-1, -1, 3))
         ctx = {"scene": scene, "scene_rot": scene_rot, "proprio": proprio, "fps": fps, "fps_rot": rot(fps_pos), "fps_pos": fps_pos}
+        if self.latent:  # latent tokens have no xyz: all sit at the gripper (or the bounds' centre)
+            anchor = gripper_pos if self.cfg.latent_position == "gripper" else torch.zeros_like(gripper_pos)
+            ctx["latent_rot"] = rot(anchor[:, None].expand(-1, self.cfg.vae["latent_tokens"], -1))
         ctx["scene_kv"] = [layer.context_kv(scene, scene_rot) for layer in self.scene_cross]
         if lang is not None:
-            lang_layers = [self.lang_cross, *self.self_lang, self.pos_lang, self.rot_lang]
+            lang_layers = [self.lang_cross, *self.self_lang, self.pos_lang] + ([] if self.latent else [self.rot_lang])
             ctx["lang_kv"] = [layer.context_kv(lang) for layer in lang_layers]
         return ctx
 
     def forward(self, noisy: torch.Tensor, t: torch.Tensor, ctx: dict, lang: torch.Tensor, lang_mask=None):
-        """noisy (B, P, 3 + rot) in normalised units; t (B,). Returns (pos eps, rot eps, open logits)."""
+        """noisy (B, P, 3 + rot) in normalised units, or latents (B, T, D); t (B,).
+
+        Returns (pos eps, rot eps, open logits), or (latent eps, None, None) for latent diffusion."""
         b, p, _ = noisy.shape
         d = self.cfg.embedding_dim
         signal = self.time_mlp(sinusoidal_embedding(t, d)) + ctx["proprio"]
         x = self.traj_in(noisy) + sinusoidal_embedding(torch.arange(p, device=noisy.device), d)[None]
-        x_rot = self.rotary(noisy[..., :3])
+        x_rot = ctx["latent_rot"] if self.latent else self.rotary(noisy[..., :3])
         lkv = ctx.get("lang_kv") or [None] * (len(self.self_lang) + 3)
         skv = ctx.get("scene_kv") or [None] * len(self.scene_cross)
         x = self.lang_cross(x, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[0])
@@ -76,8 +87,11 @@ class TrajectoryDenoiser(nn.Module):
         pos_f, rot_f = feats, feats
         for layer in self.pos_branch:
             pos_f = layer(pos_f, signal=signal, x_rot=rots)
+        if self.latent:
+            pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
+            return self.latent_head(pos_f), None, None
         for layer in self.rot_branch:
             rot_f = layer(rot_f, signal=signal, x_rot=rots)
-        pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[-2])
-        rot_f = self.rot_lang(rot_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[-1])
+        pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
+        rot_f = self.rot_lang(rot_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 2])
         return self.pos_head(pos_f), self.rot_head(rot_f), self.open_head(pos_f)

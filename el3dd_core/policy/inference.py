@@ -28,7 +28,8 @@ class Policy:
         self.model = model.eval()
         self.processor = processor
         self._encoder = text_encoder
-        self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor | None]] = {}
+        self._sbert = None
+        self._text_cache: dict[str, tuple] = {}
 
     @classmethod
     def from_pretrained(cls, path: str | Path, text_encoder=None) -> "Policy":
@@ -50,9 +51,18 @@ class Policy:
                 self._encoder = load_text_encoder(self.processor["text_encoder"])
             if hasattr(self._encoder, "encode_tokens"):
                 feats, mask = self._encoder.encode_tokens([instruction])
-                self._text_cache[instruction] = (torch.from_numpy(feats), torch.from_numpy(mask))
+                entry = (torch.from_numpy(feats), torch.from_numpy(mask))
             else:
-                self._text_cache[instruction] = (torch.from_numpy(self._encoder.encode([instruction])), None)
+                entry = (torch.from_numpy(self._encoder.encode([instruction])), None)
+            sbert = None
+            if "sbert_encoder" in self.processor:  # the sbert component's pooled sentence vector
+                if self._sbert is None:
+                    from el3dd_core.encoders.text import load_text_encoder
+
+                    same = self.processor["sbert_encoder"] == self.processor["text_encoder"]
+                    self._sbert = self._encoder if same else load_text_encoder(self.processor["sbert_encoder"])
+                sbert = torch.from_numpy(self._sbert.encode([instruction]))
+            self._text_cache[instruction] = (*entry, sbert)
         return self._text_cache[instruction]
 
     def _camera_inputs(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,8 +98,8 @@ class Policy:
         robot_obs = np.asarray(observation["robot_obs"], dtype=np.float64)
         rgb, pcd = self._camera_inputs(observation)
         grip = np.concatenate([robot_obs[:3], euler_to_6d(robot_obs[3:6]), [float(robot_obs[14] > 0)]])
-        text, mask = self._text(instruction)
-        inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip).float()[None, None], text, mask, rgb)
+        text, mask, sbert = self._text(instruction)
+        inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip).float()[None, None], text, mask, rgb, sbert=sbert)
         raw = {} if trace is not None else None
         out = self.model.sample(inputs, generator, steps, raw)
         if trace is not None:

@@ -31,6 +31,12 @@ class DiffuserActor(nn.Module):
         self.cfg = cfg
         self.encoder = SceneEncoder(cfg, load_backbone_weights)
         self.denoiser = TrajectoryDenoiser(cfg)
+        self.vae = None
+        if cfg.diffusion == "latent":  # frozen: trained by train-vae, carried inside this checkpoint
+            from el3dd_core.vae.configuration import VAEConfig
+            from el3dd_core.vae.modeling import TrajectoryVAE
+
+            self.vae = TrajectoryVAE(VAEConfig.from_dict(cfg.vae)).requires_grad_(False).eval()
         self.pos_scheduler = NoiseScheduler(cfg.position_scheduler)
         self.rot_scheduler = NoiseScheduler(cfg.rotation_scheduler)
         lo, hi = cfg.position_bounds
@@ -44,7 +50,13 @@ class DiffuserActor(nn.Module):
     def unnormalize_pos(self, x: torch.Tensor) -> torch.Tensor:
         return (x + 1) / 2 * (self.pos_hi - self.pos_lo) + self.pos_lo
 
-    def prepare_inputs(self, pcd, curr_gripper, text, text_mask=None, rgb=None, features=None) -> dict:
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.vae is not None:
+            self.vae.eval()  # frozen, always in inference mode
+        return self
+
+    def prepare_inputs(self, pcd, curr_gripper, text, text_mask=None, rgb=None, features=None, sbert=None) -> dict:
         """Relative, normalised scene points; images at ``image_size``; at most ``text_tokens`` tokens."""
         size = self.cfg.image_size
         grip = curr_gripper[:, 0, :3]
@@ -60,33 +72,47 @@ class DiffuserActor(nn.Module):
         else:
             text = text[:, : self.cfg.text_tokens]
             text_mask = None if text_mask is None else text_mask[:, : self.cfg.text_tokens].bool()
-        return {"rgb": rgb, "features": features, "pcd": npcd, "text": text, "text_mask": text_mask,
+        return {"rgb": rgb, "features": features, "pcd": npcd, "text": text, "text_mask": text_mask, "sbert": sbert,
                 "gripper_pos": self.normalize_pos(torch.zeros_like(grip))}  # the gripper is the origin
 
     def encode(self, inputs: dict) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
-        scene, pos, lang = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"], inputs["features"])
-        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang), lang, inputs["text_mask"]
+        scene, pos, lang, mask = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"],
+                                              inputs["features"], inputs.get("sbert"))
+        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang), lang, mask
 
     # ------------------------------------------------------------ training
-    def forward(self, batch: dict, text_key: str, noise: tuple | None = None) -> dict:
+    def forward(self, batch: dict, text_key: str, noise: tuple | None = None, sbert_key: str | None = None) -> dict:
         """The training loss (so that DistributedDataParallel sees a forward call)."""
-        return self.compute_loss(batch, text_key, noise=noise)
+        return self.compute_loss(batch, text_key, noise=noise, sbert_key=sbert_key)
 
     def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> tuple:
         """(t, eps_pos, eps_rot) for a batch: drawn outside the loss so that a data-parallel run can
         draw the global batch's noise once and give each rank its slice."""
         t = torch.randint(0, self.pos_scheduler.cfg.num_train_timesteps, (batch_size,), generator=generator)
+        if self.vae is not None:  # (t, latent noise, an empty rotation slot)
+            eps = torch.randn((batch_size, self.cfg.vae["latent_tokens"], self.cfg.vae["latent_dim"]), generator=generator)
+            return t, eps, torch.zeros(batch_size, 0)
         eps_pos = torch.randn((batch_size, self.cfg.num_poses, 3), generator=generator)
         eps_rot = torch.randn((batch_size, self.cfg.num_poses, self.cfg.rotation_dim), generator=generator)
         return t, eps_pos, eps_rot
 
     def compute_loss(self, batch: dict, text_key: str, generator: torch.Generator | None = None,
-                     noise: tuple | None = None) -> dict:
-        """3DDA's loss on one batch of ``EpisodeDataset`` samples; ``text_key`` names the embedding."""
+                     noise: tuple | None = None, sbert_key: str | None = None) -> dict:
+        """The loss on one batch of ``EpisodeDataset`` samples: 3DDA's in action space, the paper's
+        ``||eps_theta(o, l, c, h_i, i) - eps||^2`` in latent space. ``text_key``/``sbert_key`` name
+        the embeddings (the S-BERT one only with the sbert component)."""
         inputs = self.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch[text_key], batch.get(f"{text_key}_mask"),
-                                     batch.get("rgb"), batch.get("features"))
+                                     batch.get("rgb"), batch.get("features"), batch[sbert_key] if sbert_key else None)
         ctx, lang, mask = self.encode(inputs)
         traj = batch["trajectory"]
+        if self.vae is not None:
+            t, eps, _ = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
+            with torch.no_grad():
+                mean, _ = self.vae.encode(traj, batch["trajectory_open"][..., 0])
+            z0 = mean * self.vae.cfg.scale_factor  # the encoder mean: deterministic targets
+            pred, _, _ = self.denoiser(self.pos_scheduler.add_noise(z0, eps, t), t, ctx, lang, mask)
+            loss = F.mse_loss(pred, eps)
+            return {"loss": loss, "latent": loss.detach()}
         pos, rot = self.normalize_pos(traj[..., :3]), traj[..., 3:]
         t, eps_pos, eps_rot = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
         noisy = torch.cat([self.pos_scheduler.add_noise(pos, eps_pos, t), self.rot_scheduler.add_noise(rot, eps_rot, t)], -1)
@@ -105,6 +131,8 @@ class DiffuserActor(nn.Module):
         ``steps``, the relative xyz and open probability after every denoising step.
         """
         ctx, lang, mask = self.encode(inputs)
+        if self.vae is not None:
+            return self._sample_latent(ctx, lang, mask, inputs["pcd"].shape[0], generator, steps, trace)
         b = inputs["pcd"].shape[0]
         p, r = self.cfg.num_poses, self.cfg.rotation_dim
         steps = steps or self.cfg.inference_steps
@@ -122,6 +150,23 @@ class DiffuserActor(nn.Module):
         if trace is not None:
             trace["fps_xyz"] = self.unnormalize_pos(ctx["fps_pos"])
         return {"xyz": self.unnormalize_pos(x[..., :3]), "rotation_6d": x[..., 3:], "open": torch.sigmoid(open_logits)[..., 0]}
+
+    def _sample_latent(self, ctx, lang, mask, b, generator, steps, trace) -> dict:
+        """Denoise a latent, then decode it; the trace gets the decoded trajectory of every step."""
+        vcfg = self.vae.cfg
+        self.pos_scheduler.set_timesteps(steps or self.cfg.inference_steps)
+        z = torch.randn((b, vcfg.latent_tokens, vcfg.latent_dim), generator=generator)
+        for t in self.pos_scheduler.timesteps:
+            tt = torch.full((b,), int(t), dtype=torch.long)
+            eps, _, _ = self.denoiser(z, tt, ctx, lang, mask)
+            z = self.pos_scheduler.step(eps, int(t), z, generator)
+            if trace is not None:
+                dec = self.vae.decode(z / vcfg.scale_factor)
+                trace.setdefault("steps", []).append((dec["xyz"], torch.sigmoid(dec["open_logits"])))
+        if trace is not None:
+            trace["fps_xyz"] = self.unnormalize_pos(ctx["fps_pos"])
+        dec = self.vae.decode(z / vcfg.scale_factor)
+        return {"xyz": dec["xyz"], "rotation_6d": dec["rotation_6d"], "open": torch.sigmoid(dec["open_logits"])}
 
     # ------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | Path) -> None:

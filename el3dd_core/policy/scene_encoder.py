@@ -56,9 +56,18 @@ class SceneEncoder(nn.Module):
             weights = cfg.backbone_weights if load_backbone_weights and cfg.backbone_weights != "random" else None
             self.trunk = ClipResNetTrunk(cfg.backbone_model, weights)
             self.fpn = StrideEightFPN(self.trunk.channels, d)
+        elif cfg.backbone == "lseg":
+            from el3dd_core.encoders.lseg import LSegTrunk
+
+            weights = cfg.backbone_weights if load_backbone_weights and cfg.backbone_weights != "random" else None
+            self.trunk = LSegTrunk(weights, cfg.lseg_size)
+            self.lseg_proj = nn.Conv2d(self.trunk.channels["lseg"], d, 1)
         else:
             self.cnn = SmallCNN(cfg.cnn_width, d)
-        self.text_proj = nn.Linear(cfg.text_dim, d)
+        concat = cfg.sbert_dim if cfg.sbert_combine == "concat" else 0
+        self.text_proj = nn.Linear(cfg.text_dim + concat, d)
+        if cfg.sbert_dim and cfg.sbert_combine == "token":
+            self.sbert_proj = nn.Linear(cfg.sbert_dim, d)
         self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads, conditioned=False) for _ in range(cfg.num_vl_attn_layers))
         self.rotary = RotaryPositionEncoding3D(d)
 
@@ -67,14 +76,31 @@ class SceneEncoder(nn.Module):
         if self.cfg.backbone == "clip_rn50":
             feats = features if features is not None else self.trunk(rgb, ("res3", "res4", "res5"))
             return self.fpn(feats)
+        if self.cfg.backbone == "lseg":
+            feats = features if features is not None else self.trunk(rgb)
+            return self.lseg_proj(feats["lseg"])
         if rgb is None:
             raise ValueError("the cnn backbone trains from pixels: cached features cannot be used")
         return self.cnn(rgb)
 
-    def forward(self, rgb, pcd, text, text_mask=None, features=None):
-        """rgb/pcd (B, ncam, 3, H, W) (pcd normalised to [-1, 1]); text (B, L, text_dim).
+    def language(self, text, text_mask=None, sbert=None):
+        """Language tokens (B, L', D) and their mask, with the S-BERT vector combined if configured."""
+        if not self.cfg.sbert_dim:
+            return self.text_proj(text), text_mask
+        if sbert is None:
+            raise ValueError("this policy has the sbert component: it needs the S-BERT sentence embedding")
+        if self.cfg.sbert_combine == "concat":
+            return self.text_proj(torch.cat([text, sbert[:, None].expand(-1, text.shape[1], -1)], -1)), text_mask
+        lang = torch.cat([self.text_proj(text), self.sbert_proj(sbert)[:, None]], 1)
+        if text_mask is not None:
+            text_mask = torch.cat([text_mask, text_mask.new_ones(text_mask.shape[0], 1)], 1)
+        return lang, text_mask
 
-        Returns scene tokens (B, N, D), their positions (B, N, 3), language tokens (B, L, D).
+    def forward(self, rgb, pcd, text, text_mask=None, features=None, sbert=None):
+        """rgb/pcd (B, ncam, 3, H, W) (pcd normalised to [-1, 1]); text (B, L, text_dim); sbert (B, S).
+
+        Returns scene tokens (B, N, D), their positions (B, N, 3), language tokens (B, L', D) and
+        the language mask.
         """
         b, ncam = pcd.shape[:2]
         flat = None if rgb is None else rgb.flatten(0, 1)
@@ -85,7 +111,7 @@ class SceneEncoder(nn.Module):
         pos = F.interpolate(pcd.flatten(0, 1), size=(h, w), mode="bilinear", align_corners=False)
         tokens = f.reshape(b, ncam, -1, h * w).permute(0, 1, 3, 2).reshape(b, ncam * h * w, -1)
         pos = pos.reshape(b, ncam, 3, h * w).permute(0, 1, 3, 2).reshape(b, ncam * h * w, 3)
-        lang = self.text_proj(text)
+        lang, text_mask = self.language(text, text_mask, sbert)
         for layer in self.vl_layers:
             tokens = layer(tokens, context=lang, context_mask=text_mask)
-        return tokens, pos, lang
+        return tokens, pos, lang, text_mask

@@ -8,7 +8,7 @@ cameras a call asks for, so physics-only steps cost about a millisecond.
 
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 import pybullet as pb

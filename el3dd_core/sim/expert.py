@@ -247,7 +247,6 @@ class Expert:
         return min(clear, key=lambda p: abs(p[0] - spot[0]))
 
     def push_into_drawer(self) -> Iterator[tuple]:
-        snap = self.env.snapshot()
         color = next(c for c in ("red", "blue", "pink") if self._on_table(c))
         pos, _ = self.block(color)
         target_x = np.clip(pos[0], L.DRAWER_ORIGIN[0] - 0.08, L.DRAWER_ORIGIN[0] + 0.08)

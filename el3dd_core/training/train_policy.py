@@ -32,7 +32,13 @@ class TrainConfig:
     """lr/weight_decay: AdamW with a constant learning rate, as the reference.
     ema_decay: 0 disables the exponential moving average of the weights.
     val_every / checkpoint_every: in steps; 0 disables.
-    text_embedding: an embedding name of the dataset (``meta.json["embeddings"]``); None = the first.
+    text_embedding: an embedding name of the dataset (``meta.json["embeddings"]``); None = the first
+        CLIP one, else the first.
+    components: the EL3DD components on top of the baseline: any of "sbert", "lseg".
+    sbert_embedding: the S-BERT embedding used by the sbert component; None = the first S-BERT one.
+    vae: a train-vae folder: diffusion then runs in its latent space.
+    feature_cache: a backbone id under ``DATA/features/`` (``el3dd preprocess --feature-cache``):
+        the frozen trunk's features are read instead of computed. Needs augment "none".
     """
 
     preset: str = "desk-cpu"
@@ -48,6 +54,10 @@ class TrainConfig:
     seed: int = 0
     text_embedding: str | None = None
     augment: str = "none"
+    components: tuple[str, ...] = ()
+    sbert_embedding: str | None = None
+    vae: str | None = None
+    feature_cache: str | None = None
 
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1:
@@ -57,6 +67,10 @@ class TrainConfig:
         if not 0 <= self.val_fraction < 1:
             raise ValueError("val_fraction must be in [0, 1)")
         preset(self.preset)  # validates the name
+        self.components = tuple(self.components)
+        bad = [c for c in self.components if c not in ("sbert", "lseg")]
+        if bad:
+            raise ValueError(f"unknown component(s) {', '.join(bad)}; choose from lseg, sbert (or none)")
 
 
 def _camera_shapes(h5_path: Path, cameras) -> dict:
@@ -91,7 +105,8 @@ def _collate(ds: EpisodeDataset, idx) -> dict:
 
 
 @torch.no_grad()
-def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, seed: int) -> dict:
+def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, seed: int,
+             sbert_key: str | None = None) -> dict:
     """Denoised-trajectory errors on held-out samples: position (mm), rotation (deg), gripper accuracy."""
     if len(ds) == 0:
         return {}
@@ -99,7 +114,7 @@ def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, se
     batch = _collate(ds, idx)
     model.eval()
     inputs = model.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch[text_key], batch.get(f"{text_key}_mask"),
-                                  batch.get("rgb"), batch.get("features"))
+                                  batch.get("rgb"), batch.get("features"), batch[sbert_key] if sbert_key else None)
     pred = model.sample(inputs, torch.Generator().manual_seed(seed))
     model.train()
     pos_mm = (pred["xyz"] - batch["trajectory"][..., :3]).norm(dim=-1).mean().item() * 1000
@@ -120,21 +135,34 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         raise DataError(f"{data}: not a preprocessed el3dd dataset (no meta.json); run el3dd preprocess first")
     meta = json.loads(meta_path.read_text())
     names = meta.get("embeddings", [])
-    text = cfg.text_embedding or (names[0] if names else None)
+    clip_names = [n for n in names if n.startswith("clip")]
+    text = cfg.text_embedding or (clip_names or names or [None])[0]
     if text is None or text not in names:
         raise DataError(f"{data}: no instruction embedding {text!r} (have: {', '.join(names) or 'none'}); "
                         f"preprocess with --text-encoders")
     text_key = f"text_{text}"
+    embeddings = (text,)
+    sbert = None
+    if "sbert" in cfg.components:
+        sbert_names = [n for n in names if n.startswith("sbert")]
+        sbert = cfg.sbert_embedding or (sbert_names[0] if sbert_names else None)
+        if sbert is None or sbert not in sbert_names:
+            raise DataError(f"{data}: the sbert component needs an S-BERT embedding (have: {', '.join(names) or 'none'}); "
+                            "preprocess with --text-encoders sbert,clip")
+        embeddings = (text, sbert) if sbert != text else (text,)
+    sbert_key = f"text_{sbert}" if sbert else None
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
-    dcfg = DatasetConfig(embeddings=(text,), augment=cfg.augment)
+    dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache)
     from el3dd_core.data.embeddings import read_encoder_spec
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
     processor = {"text_embedding": text, "text_encoder": read_encoder_spec(data / "embeddings" / f"{text}.h5"),
                  "cameras": list(dcfg.cameras), "resize": dcfg.resize, "crop": list(dcfg.crop),
                  "camera_shapes": _camera_shapes(data / meta["files"][0], dcfg.cameras)}
+    if sbert:
+        processor.update(sbert_embedding=sbert, sbert_encoder=read_encoder_spec(data / "embeddings" / f"{sbert}.h5"))
     train_ds = EpisodeDataset(data, dcfg, files=train_files, seed=cfg.seed)
-    val_ds = EpisodeDataset(data, DatasetConfig(embeddings=(text,)), files=val_files)
+    val_ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings, feature_cache=cfg.feature_cache), files=val_files)
     if len(train_ds) == 0:
         raise DataError(f"{data}: no training samples")
 
@@ -146,10 +174,35 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         raise ValueError(f"{run}: has no complete checkpoint to resume from")
 
     pcfg = policy_config or preset(cfg.preset)
-    pcfg.text_dim = int(train_ds[0][text_key].shape[-1])
+    if ("lseg" in cfg.components) != (pcfg.backbone == "lseg"):
+        raise ValueError("the lseg component is the lseg backbone: give both or neither "
+                         f"(components {list(cfg.components)}, backbone {pcfg.backbone!r})")
+    first = train_ds[0]
+    pcfg.text_dim = int(first[text_key].shape[-1])
+    pcfg.sbert_dim = int(first[sbert_key].shape[-1]) if sbert_key else 0
+    if sbert_key and first[sbert_key].dim() != 1:
+        raise DataError(f"{data}: embedding {sbert!r} is not a pooled sentence vector")
     pcfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
+    vae = None
+    if cfg.vae is not None:
+        from el3dd_core.vae.modeling import TrajectoryVAE
+
+        vae = TrajectoryVAE.from_pretrained(cfg.vae)
+        if vae.cfg.num_poses != pcfg.num_poses:
+            raise ValueError(f"{cfg.vae}: the VAE encodes {vae.cfg.num_poses} poses, the data has {pcfg.num_poses}")
+        pcfg.diffusion, pcfg.vae = "latent", vae.cfg.to_dict()
     torch.manual_seed(cfg.seed)
     model = DiffuserActor(pcfg)
+    if vae is not None:
+        model.vae.load_state_dict(vae.state_dict())
+    trunk = getattr(model.encoder, "trunk", None)
+    if cfg.feature_cache and (trunk is None or trunk.backbone_id != cfg.feature_cache):
+        raise ValueError(f"{data}: the feature cache {cfg.feature_cache!r} is not of this policy's frozen backbone "
+                         f"({trunk.backbone_id if trunk is not None else pcfg.backbone + ', which trains from pixels'})")
+    if cfg.feature_cache and dcfg.crop[1] - dcfg.crop[0] != pcfg.image_size:
+        raise ValueError(f"the feature cache holds features of {dcfg.crop[1] - dcfg.crop[0]} px images, but the policy "
+                         f"sees {pcfg.image_size} px: inference would see another token grid; use image_size "
+                         f"{dcfg.crop[1] - dcfg.crop[0]} or no cache")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad} if cfg.ema_decay else None
@@ -185,7 +238,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             sl = slice(rank * per_rank, (rank + 1) * per_rank)
             train_ds.augment_round = step
             batch = _collate(train_ds, idx[sl])
-            out = net(batch, text_key, (t[sl], e_pos[sl], e_rot[sl]))
+            out = net(batch, text_key, (t[sl], e_pos[sl], e_rot[sl]), sbert_key)
             opt.zero_grad(set_to_none=True)
             out["loss"].backward()
             opt.step()
@@ -197,7 +250,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             step += 1
             log = {k: round(float(v.detach()), 5) for k, v in out.items()}
             if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps) and rank == 0:
-                log.update(validate(model, val_ds, text_key, cfg.val_samples, cfg.seed))
+                log.update(validate(model, val_ds, text_key, cfg.val_samples, cfg.seed, sbert_key))
                 history.append({"step": step, **log})
             if on_step and rank == 0:
                 on_step(step, log)

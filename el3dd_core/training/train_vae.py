@@ -1,0 +1,151 @@
+"""``el3dd train-vae``: fit the trajectory VAE on a preprocessed dataset's targets.
+
+The VAE sees only ``targets/trajectory`` and ``targets/open`` (no images), so the whole target
+set is read into memory once. Held-out episodes (whole files) give the validation errors:
+position (mm), rotation (degrees) and gripper-state accuracy of mean-latent reconstructions.
+At the end the latent scale factor (1 / std of the training latents' means) is stored in the
+config, as latent diffusion models do, so the diffusion model sees unit-variance latents.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+import torch
+
+from el3dd_core.data.calvin_split import DataError
+from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
+from el3dd_core.io import write_json
+from el3dd_core.training.checkpoint import latest_checkpoint, load_optimizer, save_checkpoint
+from el3dd_core.training.train_policy import split_files
+from el3dd_core.vae.configuration import VAEConfig
+from el3dd_core.vae.modeling import TrajectoryVAE
+
+
+@dataclass
+class VAETrainConfig:
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    checkpoint_every: int = 500
+    val_every: int = 500
+    val_fraction: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError("steps and batch_size must be >= 1")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError("val_fraction must be in [0, 1)")
+
+
+def load_targets(data: Path, files: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    trajs, opens = [], []
+    for f in files:
+        path = data / f
+        try:
+            with h5py.File(path, "r") as h:
+                trajs.append(h["targets/trajectory"][:])
+                opens.append(h["targets/open"][:])
+        except (OSError, KeyError) as e:
+            raise DataError(f"{path}: cannot read targets/trajectory and targets/open ({e})") from None
+    if not trajs:
+        return torch.zeros(0, 19, 9), torch.zeros(0, 19)
+    return torch.from_numpy(np.concatenate(trajs)).float(), torch.from_numpy(np.concatenate(opens)).float()
+
+
+@torch.no_grad()
+def reconstruction_errors(vae: TrajectoryVAE, traj: torch.Tensor, opn: torch.Tensor) -> dict:
+    """Mean-latent reconstruction: mean position error (mm), rotation error (deg), gripper accuracy."""
+    if len(traj) == 0:
+        return {}
+    vae.eval()
+    mean, _ = vae.encode(traj, opn)
+    rec = vae.decode(mean)
+    vae.train()
+    pos = (rec["xyz"] - traj[..., :3]).norm(dim=-1)
+    rot = rotation_angle_deg(sixd_to_matrix(rec["rotation_6d"].double()).numpy(), sixd_to_matrix(traj[..., 3:].double()).numpy())
+    acc = ((rec["open_logits"] > 0).float() == opn).float().mean().item()
+    return {"val_pos_mm": round(pos.mean().item() * 1000, 3), "val_pos_mm_p95": round(float(pos.quantile(0.95)) * 1000, 3),
+            "val_rot_deg": round(float(rot.mean()), 3), "val_gripper_acc": round(acc, 5)}
+
+
+def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config: VAEConfig | None = None,
+              resume: bool = False, on_step: Callable[[int, dict], None] | None = None) -> dict:
+    data, run = Path(data), Path(run)
+    meta_path = data / "meta.json"
+    if not meta_path.exists():
+        raise DataError(f"{data}: not a preprocessed el3dd dataset (no meta.json); run el3dd preprocess first")
+    meta = json.loads(meta_path.read_text())
+    train_files, val_files = split_files(meta["files"], cfg.val_fraction)
+    traj, opn = load_targets(data, train_files)
+    val_traj, val_open = load_targets(data, val_files)
+    if len(traj) == 0:
+        raise DataError(f"{data}: no training targets")
+    run_cfg = run / "train_config.json"
+    ckpt = latest_checkpoint(run) if resume else None
+    if run_cfg.exists() and not resume:
+        raise ValueError(f"{run}: already holds a training run; pass --resume to continue it or choose another --out")
+    vcfg = vae_config or VAEConfig()
+    vcfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
+    vcfg.num_poses = int(traj.shape[1])
+    if ckpt is not None:
+        saved = json.loads((ckpt / "config.json").read_text())
+        saved.pop("architecture")
+        vcfg = VAEConfig.from_dict(saved)
+    torch.manual_seed(cfg.seed)
+    vae = TrajectoryVAE(vcfg)
+    opt = torch.optim.AdamW(vae.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start, history = 0, []
+    if ckpt is not None:
+        from safetensors.torch import load_file
+
+        vae.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)
+        load_optimizer(opt, vae, ckpt)
+        state = json.loads((ckpt / "trainer_state.json").read_text())
+        start, history = int(state["step"]), state.get("history", [])
+    else:
+        run.mkdir(parents=True, exist_ok=True)
+        write_json(run_cfg, {"train": asdict(cfg), "vae": vcfg.to_dict(), "data": str(data.resolve())})
+
+    def checkpoint(step: int) -> None:
+        save_checkpoint(run, step, vae, opt, None, {"history": history})
+
+    step = start
+    vae.train()
+    try:
+        while step < cfg.steps:
+            g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+            idx = torch.randint(0, len(traj), (cfg.batch_size,), generator=g)
+            out = vae.loss(traj[idx], opn[idx], g)
+            opt.zero_grad(set_to_none=True)
+            out["loss"].backward()
+            opt.step()
+            step += 1
+            log = {k: round(float(v.detach()), 6) for k, v in out.items()}
+            if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps):
+                log.update(reconstruction_errors(vae, val_traj, val_open))
+                history.append({"step": step, **log})
+            if on_step:
+                on_step(step, log)
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                checkpoint(step)
+    except KeyboardInterrupt:
+        checkpoint(step)
+        raise
+    checkpoint(step)
+    with torch.no_grad():
+        vae.eval()
+        mean, _ = vae.encode(traj, opn)
+        vae.cfg.scale_factor = float(1.0 / mean.std().clamp_min(1e-6))
+    vae.save_pretrained(run / "final")
+    final = reconstruction_errors(vae, val_traj, val_open)
+    write_json(run / "final" / "metrics.json", {"step": step, "validation": final, "train_samples": len(traj),
+                                                "val_samples": len(val_traj), "scale_factor": vae.cfg.scale_factor})
+    return {"step": step, "history": history, "validation": final, "run": str(run), "scale_factor": vae.cfg.scale_factor}
