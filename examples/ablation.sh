@@ -8,7 +8,7 @@
 # Settings (environment variables):
 #   LSEG_CKPT    LSeg's demo_e200.ckpt. Unset: a tiny random LSeg, which exercises the pipeline but
 #                measures nothing about the paper's claim (no LSeg weights can be downloaded here).
-#   STEPS        policy training steps per row (default 2000); VAE_STEPS (default 3000)
+#   STEPS        policy training steps per row (default 2000); VAE_STEPS (default 4000)
 #   PRESET       desk-cpu (default) or 3dda-calvin
 #   CHAINS       evaluation chains per row (default 100; the benchmark is 1000); WORKERS (default 2)
 #   EXTRA_EVAL   extra arguments for el3dd evaluate (e.g. "--calvin-config /data/task_D_D/validation")
@@ -17,7 +17,7 @@ set -euo pipefail
 DATA=${1:?usage: ablation.sh DATA OUT [ENV]}
 OUT=${2:?usage: ablation.sh DATA OUT [ENV]}
 ENV=${3:-desk}
-STEPS=${STEPS:-2000}; VAE_STEPS=${VAE_STEPS:-3000}; PRESET=${PRESET:-desk-cpu}
+STEPS=${STEPS:-2000}; VAE_STEPS=${VAE_STEPS:-4000}; PRESET=${PRESET:-desk-cpu}
 CHAINS=${CHAINS:-100}; WORKERS=${WORKERS:-2}; EXTRA_EVAL=${EXTRA_EVAL:-}
 if [[ -n "${LSEG_CKPT:-}" ]]; then LSEG=(--backbone-weights "$LSEG_CKPT" --lseg-size full)
 else LSEG=(--backbone-weights random --lseg-size tiny); echo "LSEG_CKPT unset: the lseg rows use a tiny random LSeg"; fi

@@ -22,7 +22,7 @@ from el3dd_core.vae.modeling import TrajectoryVAE, VAECheckpointError
 
 from conftest import TINY_POLICY
 
-TINY_VAE = dict(width=32, num_layers=1, num_heads=2, latent_tokens=2, latent_dim=4)
+TINY_VAE = dict(width=64, num_layers=2, latent_tokens=2, latent_dim=4)
 
 
 # ----------------------------------------------------------------------------- LSeg
@@ -202,10 +202,16 @@ def test_vae_round_trip_save_load_and_scale(tiny_vae, desk_h5):
 
 
 def test_vae_resume_equals_uninterrupted(desk_h5, tmp_path):
-    kw = dict(batch_size=8, checkpoint_every=3, val_every=0, val_fraction=0.0)
-    full = train_vae(desk_h5, tmp_path / "a", VAETrainConfig(steps=6, **kw), VAEConfig(**TINY_VAE))
-    train_vae(desk_h5, tmp_path / "b", VAETrainConfig(steps=3, **kw), VAEConfig(**TINY_VAE))
-    resumed = train_vae(desk_h5, tmp_path / "b", VAETrainConfig(steps=6, **kw), VAEConfig(**TINY_VAE), resume=True)
+    import shutil
+
+    kw = dict(steps=6, batch_size=8, checkpoint_every=3, val_every=0, val_fraction=0.0)
+    full = train_vae(desk_h5, tmp_path / "a", VAETrainConfig(**kw), VAEConfig(**TINY_VAE))
+    train_vae(desk_h5, tmp_path / "b", VAETrainConfig(**kw), VAEConfig(**TINY_VAE))
+    # as if interrupted after step 3: only that checkpoint survives
+    shutil.rmtree(tmp_path / "b" / "final")
+    shutil.rmtree(tmp_path / "b" / "checkpoints" / "step_00000006")
+    (tmp_path / "b" / "checkpoints" / "latest").write_text("step_00000003\n")
+    resumed = train_vae(desk_h5, tmp_path / "b", VAETrainConfig(**kw), VAEConfig(**TINY_VAE), resume=True)
     a = TrajectoryVAE.from_pretrained(tmp_path / "a").state_dict()
     b = TrajectoryVAE.from_pretrained(tmp_path / "b").state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a) and full["scale_factor"] == resumed["scale_factor"]
@@ -230,7 +236,7 @@ def test_vae_meets_the_reconstruction_targets_on_held_out_episodes(tmp_path):
 
     collect(tmp_path / "raw", CollectConfig(episodes=12, seed=11), workers=2)
     preprocess(tmp_path / "raw", tmp_path / "h5", PreprocessConfig(), workers=2)
-    res = train_vae(tmp_path / "h5", tmp_path / "vae", VAETrainConfig(steps=3000, val_every=0, val_fraction=0.25))
+    res = train_vae(tmp_path / "h5", tmp_path / "vae", VAETrainConfig(steps=4000, val_every=0, val_fraction=0.25))
     v = res["validation"]
     assert v["val_pos_mm"] <= 5 and v["val_rot_deg"] <= 3 and v["val_gripper_acc"] >= 0.99, v
 

@@ -10,6 +10,7 @@ config, as latent diffusion models do, so the diffusion model sees unit-variance
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -29,7 +30,10 @@ from el3dd_core.vae.modeling import TrajectoryVAE
 
 @dataclass
 class VAETrainConfig:
-    steps: int = 3000
+    """AdamW with a cosine decay of the learning rate from ``lr`` to 0 over ``steps`` (computed
+    from the step index, so resuming continues the same schedule)."""
+
+    steps: int = 4000
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.0
@@ -124,6 +128,8 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
             g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             idx = torch.randint(0, len(traj), (cfg.batch_size,), generator=g)
             out = vae.loss(traj[idx], opn[idx], g)
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
             opt.zero_grad(set_to_none=True)
             out["loss"].backward()
             opt.step()

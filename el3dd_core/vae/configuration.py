@@ -13,7 +13,7 @@ from el3dd_core.policy.configuration import CALVIN_REL_BOUNDS
 class VAEConfig:
     """num_poses: poses per trajectory (19 = 3DDA's 20 resampled poses minus the current one).
     latent_tokens x latent_dim: the latent the diffusion model denoises.
-    width / num_layers / num_heads: the transformer encoder and decoder.
+    width / num_layers: the MLP encoder and decoder (hidden width, hidden layers each).
     kl_weight: weight of the KL term against the reconstruction (position L1 in normalised units,
         6D L1, gripper BCE), small so the latent stays informative (as latent diffusion does).
     position_bounds: relative xyz bounds (metres) mapped to [-1, 1], from the dataset.
@@ -25,18 +25,15 @@ class VAEConfig:
     rotation_dim: int = 6
     latent_tokens: int = 4
     latent_dim: int = 8
-    width: int = 128
-    num_layers: int = 3
-    num_heads: int = 4
+    width: int = 512
+    num_layers: int = 2
     kl_weight: float = 1e-5
     position_bounds: tuple = CALVIN_REL_BOUNDS
     scale_factor: float = 1.0
 
     def __post_init__(self):
         self.position_bounds = tuple(tuple(float(v) for v in b) for b in self.position_bounds)
-        if self.width % self.num_heads:
-            raise ValueError(f"width {self.width} is not divisible by num_heads {self.num_heads}")
-        for name in ("num_poses", "latent_tokens", "latent_dim", "num_layers"):
+        for name in ("num_poses", "latent_tokens", "latent_dim", "num_layers", "width"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.kl_weight < 0 or self.scale_factor <= 0:

@@ -1,9 +1,12 @@
-"""TrajectoryVAE: a transformer that encodes a trajectory (xyz, 6D rotation, gripper per pose)
-into ``latent_tokens`` Gaussian latents and decodes latents back into the trajectory.
+"""TrajectoryVAE: encodes a trajectory (xyz, 6D rotation, gripper per pose) into
+``latent_tokens x latent_dim`` Gaussian latents and decodes latents back into the trajectory.
 
-Encoder: the pose tokens and learned latent queries attend jointly; the queries' outputs give
-mean and log-variance. Decoder: learned pose queries attend jointly with the projected latents.
-Positions are relative to the current gripper and normalised to [-1, 1] by the dataset bounds.
+Why an MLP and not a transformer: a 19-pose target is one smooth curve from the gripper to the
+next keypose, so the whole trajectory (190 numbers) is a small fixed-size vector. On held-out
+desk data an MLP (2 x 512 hidden) reached 2.7 mm / 0.2 deg in 4000 steps and 30 s, where a
+3-layer transformer VAE was still at 31 mm after 1000 steps and 200 s (docs/benchmarks.md).
+The latent is still a set of tokens for the denoiser. Positions are relative to the current
+gripper and normalised to [-1, 1] by the dataset bounds.
 """
 
 from __future__ import annotations
@@ -22,28 +25,22 @@ class VAECheckpointError(ValueError):
     pass
 
 
-def _transformer(cfg: VAEConfig) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(cfg.width, cfg.num_heads, 4 * cfg.width, dropout=0.0, batch_first=True,
-                                       norm_first=True, activation="gelu")
-    return nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
+def _mlp(n_in: int, width: int, layers: int, n_out: int) -> nn.Sequential:
+    mods, c = [], n_in
+    for _ in range(layers):
+        mods += [nn.Linear(c, width), nn.GELU()]
+        c = width
+    return nn.Sequential(*mods, nn.Linear(c, n_out))
 
 
 class TrajectoryVAE(nn.Module):
     def __init__(self, cfg: VAEConfig):
         super().__init__()
         self.cfg = cfg
-        d, p, t = cfg.width, cfg.num_poses, cfg.latent_tokens
-        feat = 3 + cfg.rotation_dim + 1
-        self.enc_in = nn.Linear(feat, d)
-        self.enc_pose_emb = nn.Parameter(torch.randn(1, p, d) * 0.02)
-        self.latent_queries = nn.Parameter(torch.randn(1, t, d) * 0.02)
-        self.encoder = _transformer(cfg)
-        self.to_stats = nn.Linear(d, 2 * cfg.latent_dim)
-        self.from_latent = nn.Linear(cfg.latent_dim, d)
-        self.dec_latent_emb = nn.Parameter(torch.randn(1, t, d) * 0.02)
-        self.pose_queries = nn.Parameter(torch.randn(1, p, d) * 0.02)
-        self.decoder = _transformer(cfg)
-        self.dec_out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, feat))
+        self.features = cfg.num_poses * (3 + cfg.rotation_dim + 1)
+        z = cfg.latent_tokens * cfg.latent_dim
+        self.encoder = _mlp(self.features, cfg.width, cfg.num_layers, 2 * z)
+        self.decoder = _mlp(z, cfg.width, cfg.num_layers, self.features)
         lo, hi = cfg.position_bounds
         self.register_buffer("pos_lo", torch.tensor(lo), persistent=False)
         self.register_buffer("pos_hi", torch.tensor(hi), persistent=False)
@@ -51,17 +48,13 @@ class TrajectoryVAE(nn.Module):
     def encode(self, trajectory: torch.Tensor, gripper_open: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """trajectory (B, P, 9): relative xyz (m) + 6D; gripper_open (B, P) in {0, 1} -> mean, logvar (B, T, D)."""
         xyz = 2 * (trajectory[..., :3] - self.pos_lo) / (self.pos_hi - self.pos_lo) - 1
-        x = torch.cat([xyz, trajectory[..., 3:], 2 * gripper_open[..., None] - 1], -1)
-        h = torch.cat([self.latent_queries.expand(x.shape[0], -1, -1), self.enc_in(x) + self.enc_pose_emb], 1)
-        stats = self.to_stats(self.encoder(h)[:, : self.cfg.latent_tokens])
-        mean, logvar = stats.chunk(2, dim=-1)
+        x = torch.cat([xyz, trajectory[..., 3:], 2 * gripper_open[..., None] - 1], -1).flatten(1)
+        mean, logvar = self.encoder(x).view(x.shape[0], self.cfg.latent_tokens, 2 * self.cfg.latent_dim).chunk(2, dim=-1)
         return mean, logvar.clamp(-30, 20)
 
     def decode(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         """z (B, T, D) unscaled latents -> xyz (m, relative), rotation_6d, open_logits (B, P)."""
-        p = self.cfg.num_poses
-        h = torch.cat([self.pose_queries.expand(z.shape[0], -1, -1), self.from_latent(z) + self.dec_latent_emb], 1)
-        out = self.dec_out(self.decoder(h)[:, :p])
+        out = self.decoder(z.flatten(1)).view(z.shape[0], self.cfg.num_poses, -1)
         xyz = (out[..., :3] + 1) / 2 * (self.pos_hi - self.pos_lo) + self.pos_lo
         return {"xyz": xyz, "rotation_6d": out[..., 3:9], "open_logits": out[..., 9]}
 
