@@ -68,7 +68,7 @@ def main() -> None:
     ap.add_argument("--preset", default="desk-cpu")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, default=8, help="training batch")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -90,21 +90,31 @@ def main() -> None:
                                           "denoised_tokens": x.shape[1]}
     rows = [("action", ()), ("action", ("sbert",)), ("action", ("lseg",)), ("action", ("lseg", "sbert")),
             ("latent", ()), ("latent", ("lseg", "sbert"))]
+    steps, models = {}, {}
     for diffusion, comps in rows:  # training step: forward + backward + AdamW
         m = _model(args.preset, diffusion, comps).train()
         opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
         batch = _batch(m, args.batch)
 
-        def step():
-            out = m.compute_loss(batch, "text", torch.Generator().manual_seed(0), sbert_key="sbert" if comps and "sbert" in comps else None)
+        def step(m=m, opt=opt, batch=batch, comps=comps):
+            out = m.compute_loss(batch, "text", torch.Generator().manual_seed(0), sbert_key="sbert" if "sbert" in comps else None)
             opt.zero_grad()
             out["loss"].backward()
             opt.step()
 
-        sec = _median(step, args.repeats)
         name = "+".join((diffusion,) + comps)
+        steps[name], models[name] = step, m
+        step()  # warm-up
+    times = {name: [] for name in steps}
+    for _ in range(args.repeats):  # interleaved rounds: machine noise hits every row alike
+        for name, step in steps.items():
+            t = time.perf_counter()
+            step()
+            times[name].append(time.perf_counter() - t)
+    for name, ts in times.items():
+        sec = statistics.median(ts)
         report["training"][name] = {"step_ms": round(sec * 1000, 1), "samples_per_s": round(args.batch / sec, 1),
-                                    "trainable_params_m": round(sum(p.numel() for p in m.parameters() if p.requires_grad) / 1e6, 3)}
+                                    "trainable_params_m": round(sum(p.numel() for p in models[name].parameters() if p.requires_grad) / 1e6, 3)}
     base = report["training"]["action"]["step_ms"]
     for row in report["training"].values():
         row["relative_to_baseline"] = round(row["step_ms"] / base, 2)

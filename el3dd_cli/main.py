@@ -158,6 +158,7 @@ def train_ldm(
                                          help="Frozen trunk weights: CLIP tag or file; with lseg the LSeg checkpoint; or random."),
     lseg_size: str = typer.Option("full", "--lseg-size", help="With --components lseg: full (the checkpoint's sizes) or tiny."),
     feature_cache: str = typer.Option(None, "--feature-cache", help="Read the frozen trunk's features from this cache id."),
+    max_minutes: float = typer.Option(None, "--max-minutes", help="Wall-clock budget: stop (and write the final policy) after it."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
     """Train a policy: the 3DDA baseline (action diffusion) or EL3DD (latent diffusion, sbert); torchrun for data parallel."""
@@ -181,7 +182,7 @@ def train_ldm(
         cfg = TrainConfig(preset=preset_name, steps=steps, batch_size=batch_size, lr=lr, ema_decay=ema,
                           checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding,
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
-                          feature_cache=feature_cache)
+                          feature_cache=feature_cache, max_minutes=max_minutes)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
         if "lseg" in comps:
@@ -253,11 +254,13 @@ def train_vae(
 
 
 from el3dd_cli.evaluate import evaluate, merge_eval  # noqa: E402  (commands register below)
+from el3dd_cli.demo import demo  # noqa: E402
 from el3dd_cli.visualize import visualize  # noqa: E402
 
 app.command("evaluate")(evaluate)
 app.command("merge-eval")(merge_eval)
 app.command("visualize")(visualize)
+app.command("demo")(demo)
 
 
 def main() -> None:  # pragma: no cover - console entry point

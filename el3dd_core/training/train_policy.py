@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -39,6 +40,9 @@ class TrainConfig:
     vae: a train-vae folder: diffusion then runs in its latent space.
     feature_cache: a backbone id under ``DATA/features/`` (``el3dd preprocess --feature-cache``):
         the frozen trunk's features are read instead of computed. Needs augment "none".
+    max_minutes: a wall-clock budget: training stops after the step that crosses it (and writes
+        its final policy) even before ``steps``; None = no budget. Steps stay deterministic, so a
+        budgeted run equals the first N steps of an unbudgeted one.
     """
 
     preset: str = "desk-cpu"
@@ -58,6 +62,7 @@ class TrainConfig:
     sbert_embedding: str | None = None
     vae: str | None = None
     feature_cache: str | None = None
+    max_minutes: float | None = None
 
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1:
@@ -230,8 +235,20 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
 
     step = start
     model.train()
+    deadline = None if cfg.max_minutes is None else time.monotonic() + 60 * cfg.max_minutes
+
+    def out_of_time() -> bool:
+        if deadline is None:
+            return False
+        late = torch.tensor([float(time.monotonic() >= deadline)])
+        if world > 1:  # every rank stops at the same step
+            import torch.distributed as dist
+
+            dist.all_reduce(late, op=dist.ReduceOp.MAX)
+        return bool(late.item())
+
     try:
-        while step < cfg.steps:
+        while step < cfg.steps and not out_of_time():
             g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             idx = torch.randint(0, len(train_ds), (cfg.batch_size,), generator=g)
             t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g)

@@ -1,0 +1,88 @@
+"""Desk quality: an EL3DD desk-cpu policy (latent diffusion + sbert) and the 3DDA action-space
+baseline, trained on the same data for the same wall-clock budget, evaluated on CALVIN-protocol
+chains with held-out instructions; the scripted expert and a random policy as bounds.
+Targets (issue 7): EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg len >= 1.5 over 100 chains.
+
+The two policies train at the same time, one thread each, so that both get the same share of the
+machine; then they are evaluated at the same time, one worker each.
+
+    python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from report import emit
+
+
+def _run_all(cmds: list[list[str]], env: dict) -> None:
+    procs = [subprocess.Popen(c, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for c in cmds]
+    for p, c in zip(procs, cmds):
+        _, err = p.communicate()
+        if p.returncode:
+            raise SystemExit(f"{' '.join(c)} failed:\n{err[-2000:]}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
+    ap.add_argument("--work", type=Path, default=Path("runs/desk_quality"), help="Runs and evaluations (resumable).")
+    ap.add_argument("--minutes", type=float, default=60.0, help="Training budget of each policy.")
+    ap.add_argument("--chains", type=int, default=100)
+    ap.add_argument("--bound-chains", type=int, default=None, help="Chains for the expert/random bounds (default: --chains).")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    el3dd = [sys.executable, "-m", "el3dd_cli.main"]
+    w = args.work
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    t0 = time.time()
+    if not (w / "vae" / "final" / "metrics.json").exists():
+        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae")]], dict(os.environ))
+    train = []
+    for name, extra in (("el3dd", ["--vae", str(w / "vae"), "--components", "sbert"]), ("baseline", [])):
+        if not (w / name / "final" / "model.safetensors").exists():
+            resume = ["--resume"] if (w / name / "train_config.json").exists() else []
+            train.append(el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
+                                  "--steps", "1000000", "--max-minutes", str(args.minutes), "--val-every", "1000",
+                                  "--checkpoint-every", "500"] + extra + resume)
+    _run_all(train, env)
+    trained = time.time()
+    evals = [el3dd + ["evaluate", str(w / name), "--chains", str(args.chains), "--out", str(w / f"eval-{name}")]
+             for name in ("el3dd", "baseline")]
+    _run_all(evals, env)
+    bounds = args.bound_chains or args.chains
+    for ref in ("expert", "random"):  # the bounds, one after the other, two workers each
+        _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
+                 dict(os.environ))
+    report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
+              "threads_each": 1, "chains": args.chains, "bound_chains": bounds,
+              "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
+    data_meta = json.loads((args.data / "meta.json").read_text())
+    report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]
+    for name in ("el3dd", "baseline", "expert", "random"):
+        r = json.loads((w / f"eval-{name}" / "results.json").read_text())
+        row = {"success_rates": [round(x, 3) for x in r["success_rates"]], "avg_len": round(r["avg_len"], 3),
+               "chains": r["chains"], "errors": r["errors"]}
+        hist = w / name / "checkpoints" / "latest"
+        if hist.exists():
+            state = json.loads((w / name / "checkpoints" / hist.read_text().strip() / "trainer_state.json").read_text())
+            row["train_steps"] = state["step"]
+            vals = [h for h in state.get("history", []) if "val_pos_mm" in h]
+            if vals:
+                row["last_validation"] = vals[-1]
+        report["policies"][name] = row
+    e = report["policies"]["el3dd"]
+    report["targets"] = {"success_at_1": 0.6, "avg_len": 1.5}
+    report["met"] = e["success_rates"][0] >= 0.6 and e["avg_len"] >= 1.5
+    emit(report, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""el3dd demo end to end, shrunk: every stage runs, the outputs exist, a second run resumes."""
+
+import json
+
+import pytest
+
+from el3dd_core.demo import DemoConfig, run_demo
+
+
+@pytest.mark.slow
+def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
+    monkeypatch.setenv("EL3DD_CACHE", str(tmp_path / "cache"))
+    cfg = DemoConfig(minutes=1, workers=2, chains=2, step_budget=20, episodes=2, train_minutes=0.1, vae_steps=50,
+                     chain_length=1)
+    stages, notes = [], []
+
+    def stage(name, total):
+        stages.append(name)
+        return lambda n=1, **info: None
+
+    s = run_demo(tmp_path / "demo", cfg, stage, notes.append)
+    assert stages == ["collect", "preprocess", "train-vae", "train-ldm", "evaluate", "visualize"]
+    assert any("packaged all-MiniLM-L6-v2" in n or "the paper's" in n for n in notes)
+    assert (tmp_path / "demo" / "chain_0000.rrd").exists() and s["results"]["chains"] == 2
+    results = json.loads((tmp_path / "demo" / "eval" / "results.json").read_text())
+    stages.clear()
+    again = run_demo(tmp_path / "demo", cfg, stage, notes.append)  # everything is done: nothing is redone
+    assert "train-vae" not in stages and "train-ldm" not in stages and "visualize" not in stages
+    assert again["results"]["avg_len"] == results["avg_len"]
+
+
+def test_demo_config_derives_the_budget():
+    cfg = DemoConfig(minutes=30)
+    assert cfg.episodes == 16 and cfg.train_minutes == 15
+    with pytest.raises(ValueError, match="positive"):
+        DemoConfig(minutes=0)
+
+
+def test_cli_refuses_a_bad_budget(tmp_path):
+    from typer.testing import CliRunner
+
+    from el3dd_cli.main import app
+
+    res = CliRunner().invoke(app, ["demo", "--minutes", "0", "--out", str(tmp_path / "d")])
+    assert res.exit_code == 1 and "positive" in res.output and "Traceback" not in res.output
