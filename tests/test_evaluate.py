@@ -83,6 +83,9 @@ def test_shards_merge_to_the_unsharded_result(tmp_path):
     merged = merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "m")
     assert merged["success_rates"] == whole["success_rates"] and merged["per_task"] == whole["per_task"]
     assert merged["env_steps"] == whole["env_steps"]
+    for i in (0, 1):  # torchrun-style: both shards in one folder
+        evaluate(EvalConfig(**base, shard=(i, 2)), tmp_path / "same")
+    assert merge([tmp_path / "same"], tmp_path / "same")["success_rates"] == whole["success_rates"]
     evaluate(EvalConfig(policy="zero", chains=5, step_budget=15, shard=(1, 2)), tmp_path / "z1")
     with pytest.raises(ResultsError, match="different policy"):
         merge([tmp_path / "s0", tmp_path / "z1"], tmp_path / "m2")

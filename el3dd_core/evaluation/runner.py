@@ -61,11 +61,12 @@ class EvalConfig:
             raise ValueError(f"recorded chain(s) {bad} outside 0..{self.chains - 1}")
 
     def pinned(self) -> dict:
-        """What must match to resume or merge: everything that changes a chain's result."""
+        """What must match to resume or merge: everything that changes a chain's result. The shard
+        is not part of it, so the shards of one evaluation may share a folder (as torchrun ranks do)."""
         d = asdict(self)
         d.pop("record")
+        d.pop("shard")
         d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
-        d["shard"] = list(self.shard)
         return d
 
 
@@ -177,7 +178,7 @@ def evaluate(cfg: EvalConfig, out: str | Path, workers: int = 1,
     else:
         _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chain)
 
-    summary = summarize([log.done[k] for k in mine if k in log.done], cfg.pinned())
+    summary = summarize([log.done[k] for k in mine if k in log.done], cfg.pinned() | {"shard": [i, n]})
     write_json(out / f"results-{i}-of-{n}.json", summary)
     if n == 1:
         write_json(out / "results.json", summary)
