@@ -204,3 +204,20 @@ def test_cli_runs_and_merges(tmp_path):
     res = r.invoke(app, ["merge-eval", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(tmp_path / "m")])
     assert res.exit_code == 0 and "Avg. Len." in res.output
     assert json.loads((tmp_path / "m" / "results.json").read_text())["chains"] == 2
+
+
+def test_workers_never_oversubscribe_the_threads_they_were_given():
+    """Bug: each worker took cpu_count // W torch threads even under OMP_NUM_THREADS=1, so two
+    evaluations side by side ran 12x slower."""
+    import torch
+
+    from el3dd_core.evaluation.runner import worker_threads
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert worker_threads(1) == 1
+        torch.set_num_threads(max(2, os.cpu_count() or 2))
+        assert worker_threads(2) == max(1, (os.cpu_count() or 1) // 2)
+    finally:
+        torch.set_num_threads(before)

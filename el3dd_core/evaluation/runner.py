@@ -88,6 +88,15 @@ def cached_chains(n: int) -> list[tuple[dict, tuple]]:
     return chains
 
 
+def worker_threads(workers: int) -> int:
+    """Torch threads per worker: the cores split over the workers, never more than this process
+    may use (OMP_NUM_THREADS / torch.set_num_threads), because oversubscribed OpenMP threads
+    spin against each other (two 2-thread evaluations on 2 cores ran 12x slower than one)."""
+    import torch
+
+    return max(1, min((os.cpu_count() or 1) // max(1, workers), torch.get_num_threads()))
+
+
 # ----------------------------------------------------------------------------- worker side
 _WORKER: dict = {}
 
@@ -159,7 +168,7 @@ def evaluate(cfg: EvalConfig, out: str | Path, workers: int = 1,
         if k in log.done and on_chain is not None:
             on_chain(log.done[k], {"resumed": True})
     record_dir = out / "recordings"
-    threads = max(1, (os.cpu_count() or 1) // max(1, workers))
+    threads = worker_threads(workers)
 
     def record_path(k: int) -> str | None:
         return str(record_dir / f"chain_{k:04d}.h5") if k in cfg.record else None
