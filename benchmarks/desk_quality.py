@@ -4,7 +4,7 @@ chains with held-out instructions; the scripted expert and a random policy as bo
 Targets (issue 7): EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg len >= 1.5 over 100 chains.
 
 The two policies train at the same time, one thread each, so that both get the same share of the
-machine; then they are evaluated at the same time, one worker each.
+machine; then each is evaluated with two workers.
 
     python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
 """
@@ -54,9 +54,9 @@ def main() -> None:
                                   "--checkpoint-every", "500"] + extra + resume)
     _run_all(train, env)
     trained = time.time()
-    evals = [el3dd + ["evaluate", str(w / name), "--chains", str(args.chains), "--out", str(w / f"eval-{name}")]
-             for name in ("el3dd", "baseline")]
-    _run_all(evals, env)
+    for name in ("el3dd", "baseline"):  # one after the other, two workers each
+        _run_all([el3dd + ["evaluate", str(w / name), "--chains", str(args.chains), "--workers", "2",
+                           "--out", str(w / f"eval-{name}")]], dict(os.environ))
     bounds = args.bound_chains or args.chains
     for ref in ("expert", "random"):  # the bounds, one after the other, two workers each
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],

@@ -307,3 +307,21 @@ def test_train_vae_cli(desk_h5, tmp_path):
     assert "held-out reconstruction" in res.output and (tmp_path / "v" / "final" / "metrics.json").exists()
     res = CliRunner().invoke(app, ["train-vae", str(tmp_path), "--out", str(tmp_path / "w")])
     assert res.exit_code == 1 and "not a preprocessed" in res.output
+
+
+def test_latent_sampling_is_not_clipped_to_the_action_range():
+    """Bug: latent sampling reused the position scheduler, which clips the predicted clean sample
+    to +-1; unit-variance latents were cut at every step and the decoded plans were garbage."""
+    from el3dd_core.vae.configuration import VAEConfig as V
+
+    torch.manual_seed(0)
+    m = DiffuserActor(PolicyConfig(**TINY_POLICY, diffusion="latent", vae=V(**TINY_VAE).to_dict())).eval()
+    assert m.latent_scheduler.cfg.clip_sample_range is None and m.pos_scheduler.cfg.clip_sample_range == 1.0
+    seen = {}
+    m.denoiser.forward = lambda z, t, *a: (torch.zeros_like(z), None, None)  # predicts "no noise": z0 = z_t / sqrt(abar)
+    decode = m.vae.decode
+    m.vae.decode = lambda z: seen.setdefault("z", z) is not None and decode(z)
+    s = 32
+    inputs = m.prepare_inputs(torch.rand(1, 2, 3, s, s), torch.zeros(1, 1, 10), torch.randn(1, 1, 512), None, torch.rand(1, 2, 3, s, s))
+    m.sample(inputs, torch.Generator().manual_seed(0))
+    assert seen["z"].abs().max() * m.vae.cfg.scale_factor > 1.5

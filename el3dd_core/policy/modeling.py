@@ -38,6 +38,12 @@ class DiffuserActor(nn.Module):
 
             self.vae = TrajectoryVAE(VAEConfig.from_dict(cfg.vae)).requires_grad_(False).eval()
         self.pos_scheduler = NoiseScheduler(cfg.position_scheduler)
+        if self.vae is not None:
+            # The position schedule, never clipped: latents have unit variance, not a [-1, 1] range,
+            # and clipping the predicted clean latent to +-1 at every step wrecks the sample.
+            from dataclasses import replace
+
+            self.latent_scheduler = NoiseScheduler(replace(cfg.position_scheduler, clip_sample_range=None))
         self.rot_scheduler = NoiseScheduler(cfg.rotation_scheduler)
         lo, hi = cfg.position_bounds
         self.register_buffer("pos_lo", torch.tensor(lo), persistent=False)
@@ -110,7 +116,7 @@ class DiffuserActor(nn.Module):
             with torch.no_grad():
                 mean, _ = self.vae.encode(traj, batch["trajectory_open"][..., 0])
             z0 = mean * self.vae.cfg.scale_factor  # the encoder mean: deterministic targets
-            pred, _, _ = self.denoiser(self.pos_scheduler.add_noise(z0, eps, t), t, ctx, lang, mask)
+            pred, _, _ = self.denoiser(self.latent_scheduler.add_noise(z0, eps, t), t, ctx, lang, mask)
             loss = F.mse_loss(pred, eps)
             return {"loss": loss, "latent": loss.detach()}
         pos, rot = self.normalize_pos(traj[..., :3]), traj[..., 3:]
@@ -154,12 +160,13 @@ class DiffuserActor(nn.Module):
     def _sample_latent(self, ctx, lang, mask, b, generator, steps, trace) -> dict:
         """Denoise a latent, then decode it; the trace gets the decoded trajectory of every step."""
         vcfg = self.vae.cfg
-        self.pos_scheduler.set_timesteps(steps or self.cfg.inference_steps)
+        sched = self.latent_scheduler
+        sched.set_timesteps(steps or self.cfg.inference_steps)
         z = torch.randn((b, vcfg.latent_tokens, vcfg.latent_dim), generator=generator)
-        for t in self.pos_scheduler.timesteps:
+        for t in sched.timesteps:
             tt = torch.full((b,), int(t), dtype=torch.long)
             eps, _, _ = self.denoiser(z, tt, ctx, lang, mask)
-            z = self.pos_scheduler.step(eps, int(t), z, generator)
+            z = sched.step(eps, int(t), z, generator)
             if trace is not None:
                 dec = self.vae.decode(z / vcfg.scale_factor)
                 trace.setdefault("steps", []).append((dec["xyz"], torch.sigmoid(dec["open_logits"])))
