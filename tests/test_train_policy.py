@@ -85,8 +85,8 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
         torch.testing.assert_close(a[k], b[k], atol=2e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("args,problem", [(["--preset", "huge"], "unknown preset"), (["--diffusion", "latent"], "not built yet"),
-                                          (["--components", "lseg"], "not built yet")])
+@pytest.mark.parametrize("args,problem", [(["--preset", "huge"], "unknown preset"), (["--diffusion", "latent"], "needs --vae"),
+                                          (["--components", "lseg"], "needs --backbone-weights")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
                        capture_output=True, text=True)
