@@ -59,6 +59,18 @@ def latest_checkpoint(run: Path) -> Path | None:
     return path if path.exists() else None
 
 
+def resume_point(run: Path, resume: bool) -> Path | None:
+    """The checkpoint to continue from (None: start fresh); refuses to overwrite a run or to
+    resume one that has no complete checkpoint. Shared by train-ldm and train-vae."""
+    started = (run / "train_config.json").exists()
+    if started and not resume:
+        raise ValueError(f"{run}: already holds a training run; pass --resume to continue it or choose another --out")
+    ckpt = latest_checkpoint(run) if resume else None
+    if resume and ckpt is None and started:
+        raise ValueError(f"{run}: has no complete checkpoint to resume from")
+    return ckpt
+
+
 def load_optimizer(opt: torch.optim.Optimizer, model: torch.nn.Module, ckpt: Path) -> None:
     meta = json.loads((ckpt / "trainer_state.json").read_text())["optimizer"]
     tensors = load_file(str(ckpt / "optimizer.safetensors"))

@@ -25,7 +25,7 @@ from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
 from el3dd_core.policy.configuration import PolicyConfig, preset
 from el3dd_core.policy.modeling import DiffuserActor
-from el3dd_core.training.checkpoint import latest_checkpoint, load_optimizer, save_checkpoint
+from el3dd_core.training.checkpoint import load_optimizer, resume_point, save_checkpoint
 
 
 @dataclass
@@ -172,11 +172,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         raise DataError(f"{data}: no training samples")
 
     run_cfg_path = run / "train_config.json"
-    ckpt = latest_checkpoint(run) if resume else None
-    if run_cfg_path.exists() and not resume:
-        raise ValueError(f"{run}: already holds a training run; pass --resume to continue it or choose another --out")
-    if resume and ckpt is None and run_cfg_path.exists():
-        raise ValueError(f"{run}: has no complete checkpoint to resume from")
+    ckpt = resume_point(run, resume)
 
     pcfg = policy_config or preset(cfg.preset)
     if ("lseg" in cfg.components) != (pcfg.backbone == "lseg"):

@@ -22,7 +22,7 @@ import torch
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
-from el3dd_core.training.checkpoint import latest_checkpoint, load_optimizer, save_checkpoint
+from el3dd_core.training.checkpoint import load_optimizer, resume_point, save_checkpoint
 from el3dd_core.training.train_policy import split_files
 from el3dd_core.vae.configuration import VAEConfig
 from el3dd_core.vae.modeling import TrajectoryVAE
@@ -93,9 +93,7 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
     if len(traj) == 0:
         raise DataError(f"{data}: no training targets")
     run_cfg = run / "train_config.json"
-    ckpt = latest_checkpoint(run) if resume else None
-    if run_cfg.exists() and not resume:
-        raise ValueError(f"{run}: already holds a training run; pass --resume to continue it or choose another --out")
+    ckpt = resume_point(run, resume)
     vcfg = vae_config or VAEConfig()
     vcfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
     vcfg.num_poses = int(traj.shape[1])
