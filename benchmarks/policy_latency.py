@@ -1,7 +1,7 @@
 """Policy inference latency at a preset (default 3dda-calvin), batch 1, random weights, CPU threads as set.
 
-Reports full inference (encoder + N denoising steps) and one denoising step, fp32 and bf16
-autocast, with FLOPs counted by torch's FlopCounterMode and the fraction of a given matmul peak.
+Reports full inference (encoder + N denoising steps) and one denoising step: fp32, bf16
+autocast, and fp32 with the denoiser compiled (torch.compile, as ``--inference compiled``), with FLOPs counted by torch's FlopCounterMode and the fraction of a given matmul peak.
 Reference on this machine type (DESIGN §2, issue 8): the 3DDA code takes 790-840 ms full and
 24-31 ms per step; fp32 floor ~250 ms / 6.8 ms at ~300 GFLOP/s.
 
@@ -77,6 +77,28 @@ def main() -> None:
             report[dtype] = {"full_ms": round(full, 1), "step_ms": round(step, 2),
                              "full_fraction_of_peak": round(full_flops / (full / 1000) / (args.peak_gflops * 1e9), 3),
                              "step_fraction_of_peak": round(step_flops / (step / 1000) / (args.peak_gflops * 1e9), 3)}
+        # torch.compile of the denoiser (Policy(inference="compiled")), fp32, after its one-off compile.
+        # Eager and compiled alternate round by round, so that the machine's noise hits both alike.
+        eager_forward = model.denoiser.forward
+        compiled_forward = torch.compile(eager_forward, dynamic=False)
+        t0 = time.perf_counter()
+        model.denoiser.forward = compiled_forward
+        model.sample(inputs)
+        compile_s = time.perf_counter() - t0
+        rounds = {"eager": ([], []), "compiled": ([], [])}
+        for _ in range(args.repeats):
+            for name, fwd in (("eager", eager_forward), ("compiled", compiled_forward)):
+                model.denoiser.forward = fwd
+                rounds[name][0].append(_median_ms(lambda: model.sample(inputs), 1))
+                rounds[name][1].append(_median_ms(lambda: model.denoiser(x, t, ctx, lang, mask), 4))
+        model.denoiser.forward = eager_forward
+        for name, (fulls, steps) in rounds.items():
+            full, step = float(np.median(fulls)), float(np.median(steps))
+            report[f"fp32_{name}_interleaved"] = {
+                "full_ms": round(full, 1), "step_ms": round(step, 2),
+                "full_fraction_of_peak": round(full_flops / (full / 1000) / (args.peak_gflops * 1e9), 3),
+                "step_fraction_of_peak": round(step_flops / (step / 1000) / (args.peak_gflops * 1e9), 3)}
+        report["fp32_compiled_interleaved"]["compile_s"] = round(compile_s, 1)
     emit(report, args.out)
 
 

@@ -159,6 +159,11 @@ def train_ldm(
     lseg_size: str = typer.Option("full", "--lseg-size", help="With --components lseg: full (the checkpoint's sizes) or tiny."),
     feature_cache: str = typer.Option(None, "--feature-cache", help="Read the frozen trunk's features from this cache id."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Wall-clock budget: stop (and write the final policy) after it."),
+    observations: str = typer.Option("keyposes", "--observations",
+                                     help="Training observations: keyposes (3DDA) or frames (every frame, to its next keypose)."),
+    proprio: str = typer.Option(None, "--proprio",
+                                help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
+    augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
     """Train a policy: the 3DDA baseline (action diffusion) or EL3DD (latent diffusion, sbert); torchrun for data parallel."""
@@ -182,9 +187,12 @@ def train_ldm(
         cfg = TrainConfig(preset=preset_name, steps=steps, batch_size=batch_size, lr=lr, ema_decay=ema,
                           checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding,
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
-                          feature_cache=feature_cache, max_minutes=max_minutes)
+                          feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,
+                          augment=augment)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
+        if proprio is not None:
+            pcfg.proprio = proprio
         if "lseg" in comps:
             pcfg.backbone, pcfg.lseg_size = "lseg", lseg_size
         if backbone_weights is not None:

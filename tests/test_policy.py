@@ -50,6 +50,22 @@ def test_translating_scene_and_gripper_leaves_prediction_unchanged():
         torch.testing.assert_close(a[k], b[k], atol=1e-4, rtol=1e-4)
 
 
+def test_pose_proprio_sees_the_gripper_state():
+    """proprio "pose" feeds the gripper's world pose and open state: changing the open state changes
+    the plan (with "position" it cannot, the model never sees it)."""
+    torch.manual_seed(0)
+    for proprio, differs in (("pose", True), ("position", False)):
+        m = DiffuserActor(_tiny(proprio=proprio))
+        for p in m.parameters():  # AdaLN starts at zero: perturb it so that the signal matters
+            p.data.add_(torch.randn_like(p) * 0.05)
+        m.eval()
+        batch = _batch()
+        closed = {**batch, "curr_gripper": batch["curr_gripper"].clone()}
+        closed["curr_gripper"][..., 9] = 1.0
+        a, b = _predict(m, batch), _predict(m, closed)
+        assert (not torch.allclose(a["xyz"], b["xyz"], atol=1e-5)) == differs, proprio
+
+
 def test_save_load_round_trip(tmp_path):
     torch.manual_seed(0)
     m = DiffuserActor(_tiny()).eval()
@@ -77,22 +93,56 @@ def test_loading_checks_compatibility(tmp_path):
         DiffuserActor.from_pretrained(tmp_path / "nothing")
 
 
-def test_tiny_batch_is_overfit():
+def _sample_prediction():
+    from el3dd_core.diffusion.scheduler import SchedulerConfig
+
+    return dict(position_scheduler=SchedulerConfig(beta_schedule="scaled_linear", prediction_type="sample"),
+                rotation_scheduler=SchedulerConfig(beta_schedule="squaredcos_cap_v2", prediction_type="sample"))
+
+
+def test_tiny_batch_is_overfit_to_near_zero_loss():
+    """Two samples, 600 steps: the loss falls to a few % of its start and sampled trajectories
+    land within millimetres of the targets (sample prediction, as desk-cpu trains)."""
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny(embedding_dim=96))
+    m = DiffuserActor(_tiny(embedding_dim=48, **_sample_prediction()))
     batch = _batch(b=2)
+    batch["trajectory_open"] = torch.tensor([0.0, 1.0]).view(2, 1, 1).expand(2, 19, 1)  # one closes, one opens
     opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(0)
-    first = None
-    for step in range(300):
+
+    def mean_loss():
+        with torch.no_grad():
+            return sum(m.compute_loss(batch, "text", torch.Generator().manual_seed(s))["loss"].item() for s in range(5)) / 5
+
+    first = mean_loss()
+    for step in range(600):
         loss = m.compute_loss(batch, "text", g)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()
-        first = first if first is not None else loss.item()
-    with torch.no_grad():
-        final = sum(m.compute_loss(batch, "text", torch.Generator().manual_seed(s))["loss"].item() for s in range(5)) / 5
-    assert final < 0.5 * first, (first, final)  # measured: 34.8 -> 13.4
+    final = mean_loss()
+    pred = _predict(m.eval(), batch)
+    err_mm = (pred["xyz"] - batch["trajectory"][..., :3]).norm(dim=-1).mean().item() * 1000
+    assert final < 0.05 * first, (first, final)  # measured: 9.6 -> 0.28
+    assert err_mm < 5.0, err_mm  # measured 3.5 mm; the targets spread ~ 85 mm around the gripper
+    assert ((pred["open"] > 0.5).float() == batch["trajectory_open"][..., 0]).all()
+
+
+def test_sample_prediction_trains_on_clean_targets():
+    """A "sample"-prediction policy is trained to output the trajectory, not the noise (a bug once)."""
+    m = DiffuserActor(_tiny(**_sample_prediction()))
+    batch = _batch(b=2)
+    captured = {}
+    real = m.denoiser.forward
+
+    def perfect(noisy, t, ctx, lang, mask=None):
+        pos, rot, opn = real(noisy, t, ctx, lang, mask)
+        captured["ok"] = True
+        return m.normalize_pos(batch["trajectory"][..., :3]), batch["trajectory"][..., 3:], opn
+
+    m.denoiser.forward = perfect
+    out = m.compute_loss(batch, "text", torch.Generator().manual_seed(0))
+    assert captured and out["pos"].item() < 1e-6 and out["rot"].item() < 1e-6
 
 
 def test_clip_backbone_with_random_tiny_resnet(tiny_rn_name):

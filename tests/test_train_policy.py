@@ -86,7 +86,10 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
 
 
 @pytest.mark.parametrize("args,problem", [(["--preset", "huge"], "unknown preset"), (["--diffusion", "latent"], "needs --vae"),
-                                          (["--components", "lseg"], "needs --backbone-weights")])
+                                          (["--components", "lseg"], "needs --backbone-weights"),
+                                          (["--observations", "all"], "observations must be"),
+                                          (["--proprio", "full"], "proprio must be"),
+                                          (["--augment", "flip"], "augment must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
                        capture_output=True, text=True)
@@ -129,3 +132,49 @@ def test_resume_is_bit_exact_with_augmentation(h5data, tmp_path):
     a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
     b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_frame_observations_give_every_frame_a_sample(h5data):
+    import json
+
+    import numpy as np
+
+    from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+
+    meta = json.loads((h5data / "meta.json").read_text())
+    keyed = EpisodeDataset(h5data, DatasetConfig())
+    every = EpisodeDataset(h5data, DatasetConfig(observations="frames"))
+    starts = {(f, s) for f, s, _ in keyed.index}
+    assert starts <= {(f, s) for f, s, _ in every.index} and len(every) > 2 * len(keyed)
+    # every frame before a segment's last keypose is observed once, aimed at the next keypose
+    assert len({(f, s) for f, s, _ in every.index}) == len(every) and all(s < e for _, s, e in every.index)
+    fi, s, e = next(x for x in every.index if (x[0], x[1]) not in starts)
+    sample = every[every.index.index((fi, s, e))]
+    assert sample["frame"] == s and sample["next_keypose"] == e and sample["trajectory"].shape == (19, 9)
+    # off-keypose targets are computed on the fly; they agree with the ones preprocess stores
+    from el3dd_core.geometry.trajectory import sample_targets
+
+    f0, s0, e0 = keyed.index[0]
+    every._file(f0)
+    fresh = sample_targets(every._small[f0]["robot_obs"], s0, e0, 20)
+    np.testing.assert_allclose(fresh["trajectory"], keyed[0]["trajectory"].numpy(), atol=1e-5)
+    assert meta["files"]
+    with pytest.raises(ValueError, match="observations"):
+        TrainConfig(observations="everything")
+
+
+def test_compiled_inference_matches_eager(tiny_policy, desk):
+    """``inference="compiled"`` (torch.compile of the denoiser) plans what eager plans."""
+    import numpy as np
+
+    from el3dd_core.policy.inference import Policy
+
+    desk.reset()
+    obs = desk.get_obs(("static", "gripper"))
+    eager = Policy.from_pretrained(tiny_policy / "final")
+    compiled = Policy.from_pretrained(tiny_policy / "final", inference="compiled")
+    a = eager.predict(obs, "open the drawer", torch.Generator().manual_seed(0))
+    b = compiled.predict(obs, "open the drawer", torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(a["xyz"], b["xyz"], atol=1e-4)
+    with pytest.raises(ValueError, match="inference must be"):
+        Policy.from_pretrained(tiny_policy / "final", inference="fast")

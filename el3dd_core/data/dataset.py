@@ -1,7 +1,7 @@
 """Training samples from preprocessed h5 episodes, read lazily.
 
 One sample per (segment, keypose interval): the observation at frame ``s`` (the segment start or
-a keypose) and the trajectory from ``s`` to the next keypose, resampled to ``num_poses - 1`` poses
+a keypose; with ``observations="frames"`` every frame) and the trajectory from ``s`` to the next keypose, resampled to ``num_poses - 1`` poses
 relative to the current gripper (3DDA's targets). Memory stays bounded: only the index
 (file, frame pairs) is held; frames are read on demand, each worker opening its own h5 handles.
 Depth is lifted to world points here, on tensors, in one vectorised op per camera.
@@ -35,6 +35,9 @@ class DatasetConfig:
     embeddings: names of files in ``DST/embeddings/`` (without .h5) to attach per sample.
     feature_cache: a backbone id under ``DST/features/``: samples then carry its cached features
         (``features``: level -> (n_cameras, C, h, w)) instead of ``rgb``. Needs ``augment="none"``.
+    observations: ``"keyposes"`` (3DDA: one sample per keypose interval, observed at its start) or
+        ``"frames"`` (every frame, each with the trajectory to its next keypose: about 9x the
+        samples, and the off-keypose states a policy meets when it replans between keyposes).
     """
 
     cameras: tuple[str, ...] = ("static", "gripper")
@@ -45,6 +48,7 @@ class DatasetConfig:
     rescale_range: tuple[float, float] = (0.75, 1.25)
     embeddings: tuple[str, ...] = ()
     feature_cache: str | None = None
+    observations: str = "keyposes"
 
     def __post_init__(self):
         if self.feature_cache and self.augment != "none":
@@ -59,6 +63,8 @@ class DatasetConfig:
             raise ValueError(f"augment must be 'none' or 'rescale', got {self.augment!r}")
         if not 0 < self.rescale_range[0] <= self.rescale_range[1]:
             raise ValueError(f"bad rescale_range {self.rescale_range}")
+        if self.observations not in ("keyposes", "frames"):
+            raise ValueError(f"observations must be 'keyposes' or 'frames', got {self.observations!r}")
         if self.num_poses < 3:
             raise ValueError("num_poses must be >= 3")
 
@@ -87,7 +93,11 @@ class EpisodeDataset(torch.utils.data.Dataset):
         for fi, name in enumerate(self.files):
             with h5py.File(self.root / name, "r") as h:
                 keys = h["keyposes"][:]
-            self.index += [(fi, s, e) for s, e in sample_intervals(keys)]
+            intervals = sample_intervals(keys)
+            if self.cfg.observations == "frames":
+                self.index += [(fi, t, e) for s, e in intervals for t in range(s, e)]
+            else:
+                self.index += [(fi, s, e) for s, e in intervals]
         self.embeddings = {}
         for name in self.cfg.embeddings:
             path = self.root / "embeddings" / f"{name}.h5"
@@ -177,7 +187,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         rgb = None if rgbs[0] is None else torch.stack(rgbs)
         if self.cfg.augment == "rescale":
             rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
-        if "targets" in small:
+        if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}
         else:

@@ -29,11 +29,11 @@ class PolicyAgent:
     """A checkpoint written by ``el3dd train-ldm`` (its ``final``/``final_ema`` folder or the run)."""
 
     def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
-                 inference_steps: int | None = None):
+                 inference_steps: int | None = None, inference: str = "eager"):
         from el3dd_core.policy.inference import Policy
 
         self.path = resolve_policy_path(path)
-        self.policy = Policy.from_pretrained(self.path)
+        self.policy = Policy.from_pretrained(self.path, inference=inference)
         missing = [c for c in self.policy.cameras if c not in env_cameras]
         if missing:
             raise AgentError(f"{self.path}: trained on camera(s) {', '.join(missing)} that this simulator does not have "
@@ -141,7 +141,8 @@ def resolve_policy_path(path: str | Path) -> Path:
     return p
 
 
-def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None):
+def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,
+               inference: str = "eager"):
     """``spec``: expert | random | zero | a policy folder."""
     if spec == "expert":
         return ExpertAgent(env)
@@ -149,4 +150,4 @@ def make_agent(spec: str, env, replan_every: int | None = None, inference_steps:
         return RandomAgent()
     if spec == "zero":
         return ZeroAgent()
-    return PolicyAgent(spec, env.cameras, replan_every, inference_steps)
+    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference)

@@ -29,6 +29,8 @@ class EvalConfig:
     step_budget: env steps per subtask (CALVIN: 360; the 3DDA reference code allowed 1140).
     replan_every: steps of a predicted plan executed before planning again (None: the whole plan).
     inference_steps: denoising steps at inference (None: the policy's own).
+    inference: "eager" or "compiled" (``torch.compile`` of the denoiser: ~30 s to compile per
+        worker, then faster steps; results match eager to rounding).
     shard: (i, n): this process evaluates chains i, i+n, i+2n, ...
     record: chain indices whose every step is recorded for ``el3dd visualize``.
     """
@@ -40,6 +42,7 @@ class EvalConfig:
     step_budget: int = 360
     replan_every: int | None = None
     inference_steps: int | None = None
+    inference: str = "eager"
     seed: int = 0
     shard: tuple[int, int] = (0, 1)
     record: tuple[int, ...] = ()
@@ -53,6 +56,8 @@ class EvalConfig:
             raise ValueError(f"chains must be in 1..1000 (CALVIN's protocol), got {self.chains}")
         if self.step_budget < 1:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
+        if self.inference not in ("eager", "compiled"):
+            raise ValueError(f"inference must be 'eager' or 'compiled', got {self.inference!r}")
         i, n = self.shard
         if not (n >= 1 and 0 <= i < n):
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
@@ -66,6 +71,8 @@ class EvalConfig:
         d = asdict(self)
         d.pop("record")
         d.pop("shard")
+        if self.inference == "eager":  # the default is left out: folders from before the option still resume
+            d.pop("inference")
         d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
         return d
 
@@ -110,7 +117,7 @@ def _init_worker(cfg: EvalConfig, threads: int) -> None:
 
     torch.set_num_threads(threads)
     env = make_env(cfg.env, cfg.calvin_config)
-    _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps),
+    _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference),
                    instructions=dict(EVAL_INSTRUCTIONS))
 
 

@@ -32,6 +32,12 @@ class PolicyConfig:
     diffusion: "action" (3DDA: denoise poses) or "latent" (EL3DD: denoise trajectory-VAE latents).
     vae: the trajectory VAE's config (a dict) when diffusion is "latent"; its frozen weights are
         stored inside this policy's checkpoint.
+    proprio: what the model is told about the gripper. "position" (3DDA: its xyz as the query
+        token of the proprio cross-attention; everything is relative to the gripper, so the policy
+        is invariant to translating the scene, and rotation and open state must be read from the
+        images) or "pose" (also its world pose and open state, 10 values, embedded and added to the
+        conditioning signal: on a fixed desk a small from-scratch model learns where the drawer,
+        slider and switches are from these far faster than from pixels; not translation invariant).
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -65,6 +71,7 @@ class PolicyConfig:
     diffusion: str = "action"
     vae: dict | None = None
     latent_position: str = "gripper"
+    proprio: str = "position"
 
     def __post_init__(self):
         if isinstance(self.position_scheduler, dict):
@@ -99,6 +106,8 @@ class PolicyConfig:
             raise ValueError("latent diffusion needs the VAE's config (and action diffusion none)")
         if self.latent_position not in ("gripper", "center"):
             raise ValueError(f"latent_position must be 'gripper' or 'center', got {self.latent_position!r}")
+        if self.proprio not in ("position", "pose"):
+            raise ValueError(f"proprio must be 'position' or 'pose', got {self.proprio!r}")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:
             raise ValueError("inference_steps must be in 1..num_train_timesteps")
 
@@ -130,7 +139,7 @@ PRESETS = {
     "desk-cpu": lambda: PolicyConfig(
         embedding_dim=96, num_heads=4, backbone="cnn", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
-        num_branch_layers=1, fps_factor=4,
+        num_branch_layers=1, fps_factor=4, proprio="pose",
     ),
 }
 

@@ -23,6 +23,8 @@ class TrajectoryDenoiser(nn.Module):
         self.proprio_query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.proprio_layers = nn.ModuleList(Block(d, h, conditioned=False) for _ in range(cfg.num_proprio_layers))
         self.proprio_mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
+        if cfg.proprio == "pose":  # the gripper's world xyz, 6D rotation and open state (10 values)
+            self.state_mlp = nn.Sequential(nn.Linear(10, d), nn.ReLU(), nn.Linear(d, d))
         self.lang_cross = Block(d, h)
         self.scene_cross = nn.ModuleList(Block(d, h) for _ in range(cfg.num_scene_cross_layers))
         self.self_attn = nn.ModuleList(Block(d, h) for _ in range(cfg.num_self_attn_layers))
@@ -39,8 +41,10 @@ class TrajectoryDenoiser(nn.Module):
             self.rot_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.rotation_dim))
         self.rotary = RotaryPositionEncoding3D(d)
 
-    def prepare(self, scene, scene_pos, gripper_pos, lang=None):
-        """Everything that does not change across denoising steps: computed once per prediction,
+    def prepare(self, scene, scene_pos, gripper_pos, lang=None, gripper_state=None):
+        """``gripper_state`` (B, 10): world xyz, 6D rotation, open state; used when ``proprio`` is "pose".
+
+        Everything that does not change across denoising steps: computed once per prediction,
         including the keys/values of the constant contexts (scene tokens, language tokens)."""
         rot = self.rotary
         scene_rot = rot(scene_pos)
@@ -49,6 +53,10 @@ class TrajectoryDenoiser(nn.Module):
         for layer in self.proprio_layers:
             q = layer(q, context=scene, x_rot=g_rot, c_rot=scene_rot)
         proprio = self.proprio_mlp(q[:, 0])
+        if self.cfg.proprio == "pose":
+            if gripper_state is None:
+                raise ValueError("this policy's proprio is 'pose': it needs the gripper's world pose and open state")
+            proprio = proprio + self.state_mlp(gripper_state)
         n_fps = math.ceil(scene.shape[1] / self.cfg.fps_factor)
         idx = farthest_point_sampling(scene, n_fps)
         gather = idx.unsqueeze(-1)

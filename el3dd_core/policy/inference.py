@@ -23,21 +23,33 @@ from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
 from el3dd_core.sim import cameras as C
 
 
+INFERENCE_MODES = ("eager", "compiled")
+
+
 class Policy:
-    def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None):
+    """``inference``: "eager", or "compiled" (the denoiser's forward through ``torch.compile``: the
+    first prediction compiles, about 30 s on 2 cores; then each step runs ~1.5x faster on CPU,
+    matching eager to ~1e-6; benchmarks.md). Worth it for long evaluations, not for one plan."""
+
+    def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None, inference: str = "eager"):
+        if inference not in INFERENCE_MODES:
+            raise ValueError(f"inference must be one of {', '.join(INFERENCE_MODES)}, got {inference!r}")
         self.model = model.eval()
+        if inference == "compiled":
+            self.model.denoiser.forward = torch.compile(self.model.denoiser.forward, dynamic=False)
+        self.inference = inference
         self.processor = processor
         self._encoder = text_encoder
         self._sbert = None
         self._text_cache: dict[str, tuple] = {}
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, text_encoder=None) -> "Policy":
+    def from_pretrained(cls, path: str | Path, text_encoder=None, inference: str = "eager") -> "Policy":
         path = Path(path)
         proc = path / "processor.json"
         if not proc.exists():
             raise CheckpointError(f"{path}: no processor.json (not a policy written by el3dd train-ldm)")
-        return cls(DiffuserActor.from_pretrained(path), json.loads(proc.read_text()), text_encoder)
+        return cls(DiffuserActor.from_pretrained(path), json.loads(proc.read_text()), text_encoder, inference)
 
     @property
     def cameras(self) -> tuple[str, ...]:

@@ -79,12 +79,13 @@ class DiffuserActor(nn.Module):
             text = text[:, : self.cfg.text_tokens]
             text_mask = None if text_mask is None else text_mask[:, : self.cfg.text_tokens].bool()
         return {"rgb": rgb, "features": features, "pcd": npcd, "text": text, "text_mask": text_mask, "sbert": sbert,
-                "gripper_pos": self.normalize_pos(torch.zeros_like(grip))}  # the gripper is the origin
+                "gripper_pos": self.normalize_pos(torch.zeros_like(grip)),  # the gripper is the origin
+                "gripper_state": curr_gripper[:, 0, :10]}  # world xyz, 6D rotation, open state
 
     def encode(self, inputs: dict) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
         scene, pos, lang, mask = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"],
                                               inputs["features"], inputs.get("sbert"))
-        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang), lang, mask
+        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang, inputs.get("gripper_state")), lang, mask
 
     # ------------------------------------------------------------ training
     def forward(self, batch: dict, text_key: str, noise: tuple | None = None, sbert_key: str | None = None) -> dict:
@@ -117,13 +118,19 @@ class DiffuserActor(nn.Module):
                 mean, _ = self.vae.encode(traj, batch["trajectory_open"][..., 0])
             z0 = mean * self.vae.cfg.scale_factor  # the encoder mean: deterministic targets
             pred, _, _ = self.denoiser(self.latent_scheduler.add_noise(z0, eps, t), t, ctx, lang, mask)
-            loss = F.mse_loss(pred, eps)
+            loss = F.mse_loss(pred, self._target(self.latent_scheduler, eps, z0))
             return {"loss": loss, "latent": loss.detach()}
         pos, rot = self.normalize_pos(traj[..., :3]), traj[..., 3:]
         t, eps_pos, eps_rot = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
         noisy = torch.cat([self.pos_scheduler.add_noise(pos, eps_pos, t), self.rot_scheduler.add_noise(rot, eps_rot, t)], -1)
         pred_pos, pred_rot, open_logits = self.denoiser(noisy, t, ctx, lang, mask)
-        return dda_loss(pred_pos, eps_pos, pred_rot, eps_rot, open_logits, batch["trajectory_open"])
+        return dda_loss(pred_pos, self._target(self.pos_scheduler, eps_pos, pos), pred_rot,
+                        self._target(self.rot_scheduler, eps_rot, rot), open_logits, batch["trajectory_open"])
+
+    @staticmethod
+    def _target(scheduler: NoiseScheduler, noise: torch.Tensor, clean: torch.Tensor) -> torch.Tensor:
+        """What the denoiser is trained to output: the noise (epsilon prediction) or the clean sample."""
+        return noise if scheduler.cfg.prediction_type == "epsilon" else clean
 
     # ------------------------------------------------------------ inference
     @torch.inference_mode()

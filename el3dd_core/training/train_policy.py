@@ -40,6 +40,8 @@ class TrainConfig:
     vae: a train-vae folder: diffusion then runs in its latent space.
     feature_cache: a backbone id under ``DATA/features/`` (``el3dd preprocess --feature-cache``):
         the frozen trunk's features are read instead of computed. Needs augment "none".
+    observations: "keyposes" (3DDA) or "frames": which frames are training observations (see
+        ``DatasetConfig``); validation always uses keypose observations.
     max_minutes: a wall-clock budget: training stops after the step that crosses it (and writes
         its final policy) even before ``steps``; None = no budget. Steps stay deterministic, so a
         budgeted run equals the first N steps of an unbudgeted one.
@@ -63,6 +65,7 @@ class TrainConfig:
     vae: str | None = None
     feature_cache: str | None = None
     max_minutes: float | None = None
+    observations: str = "keyposes"
 
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1:
@@ -72,6 +75,10 @@ class TrainConfig:
         if not 0 <= self.val_fraction < 1:
             raise ValueError("val_fraction must be in [0, 1)")
         preset(self.preset)  # validates the name
+        if self.augment not in ("none", "rescale"):
+            raise ValueError(f"augment must be 'none' or 'rescale', got {self.augment!r}")
+        if self.observations not in ("keyposes", "frames"):
+            raise ValueError(f"observations must be 'keyposes' or 'frames', got {self.observations!r}")
         self.components = tuple(self.components)
         bad = [c for c in self.components if c not in ("sbert", "lseg")]
         if bad:
@@ -157,7 +164,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         embeddings = (text, sbert) if sbert != text else (text,)
     sbert_key = f"text_{sbert}" if sbert else None
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
-    dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache)
+    dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache,
+                         observations=cfg.observations)
     from el3dd_core.data.embeddings import read_encoder_spec
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
