@@ -63,7 +63,7 @@ def evaluate(
     replan_every: int = typer.Option(None, "--replan-every", help="Execute K poses of a plan before re-planning (default: all)."),
     inference_steps: int = typer.Option(None, "--inference-steps", help="Denoising steps (default: the policy's)."),
     inference: str = typer.Option("eager", "--inference",
-                                  help="eager, or compiled (torch.compile the denoiser: ~30 s per worker, then ~1.5x faster steps)."),
+                                  help="eager, or compiled (torch.compile the denoiser: ~30 s per worker, then 1.25-1.4x faster steps)."),
     seed: int = typer.Option(0, "--seed"),
     shard: str = typer.Option(None, "--shard", help="i/n: evaluate every n-th chain from i (default under torchrun: RANK/WORLD_SIZE)."),
     record: str = typer.Option("", "--record", help="Comma list of chain indices to record for el3dd visualize."),

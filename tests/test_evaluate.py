@@ -171,6 +171,7 @@ def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     (["expert", "--env", "calvin"], "desk only"),
     (["random", "--chains", "0"], "chains must be"),
     (["random", "--shard", "2/2"], "shard must be"),
+    (["random", "--inference", "fast"], "inference must be"),
     (["random", "--shard", "x"], "--shard must look like"),
 ])
 def test_cli_bad_input(tmp_path, args, problem):

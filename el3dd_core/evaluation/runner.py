@@ -56,8 +56,10 @@ class EvalConfig:
             raise ValueError(f"chains must be in 1..1000 (CALVIN's protocol), got {self.chains}")
         if self.step_budget < 1:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
-        if self.inference not in ("eager", "compiled"):
-            raise ValueError(f"inference must be 'eager' or 'compiled', got {self.inference!r}")
+        from el3dd_core.policy.inference import INFERENCE_MODES
+
+        if self.inference not in INFERENCE_MODES:
+            raise ValueError(f"inference must be one of {', '.join(INFERENCE_MODES)}, got {self.inference!r}")
         i, n = self.shard
         if not (n >= 1 and 0 <= i < n):
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")

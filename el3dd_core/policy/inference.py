@@ -28,7 +28,7 @@ INFERENCE_MODES = ("eager", "compiled")
 
 class Policy:
     """``inference``: "eager", or "compiled" (the denoiser's forward through ``torch.compile``: the
-    first prediction compiles, about 30 s on 2 cores; then each step runs ~1.5x faster on CPU,
+    first prediction compiles, about 30 s on 2 cores; then each step runs 1.25-1.4x faster on CPU,
     matching eager to ~1e-6; benchmarks.md). Worth it for long evaluations, not for one plan."""
 
     def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None, inference: str = "eager"):
