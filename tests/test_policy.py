@@ -178,3 +178,26 @@ def test_cached_context_keys_values_change_nothing():
         plain = m.denoiser(x, t, {k: v for k, v in ctx.items() if not k.endswith("_kv")}, lang, mask)
     for a, b in zip(cached, plain):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("branch_layers", [1, 2])
+def test_last_branch_layer_computing_only_trajectory_tokens_is_exact(monkeypatch, branch_layers):
+    """The branches' last layer returns only the trajectory tokens (the FPS tokens still serve as
+    keys and values): the plan equals the one from running every token through every layer."""
+    from el3dd_core.policy.denoiser import TrajectoryDenoiser
+
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(num_branch_layers=branch_layers)).eval()
+    for p in m.parameters():  # AdaLN starts at zero: perturb it so that every path matters
+        p.data.add_(torch.randn_like(p) * 0.05)
+    fast = _predict(m, _batch())
+
+    def every_token(layers, feats, signal, rots, p):
+        for layer in layers:
+            feats = layer(feats, signal=signal, x_rot=rots)
+        return feats[:, :p]
+
+    monkeypatch.setattr(TrajectoryDenoiser, "_branch", staticmethod(every_token))
+    full = _predict(m, _batch())
+    for k in fast:
+        torch.testing.assert_close(fast[k], full[k], atol=1e-6, rtol=1e-6)

@@ -92,14 +92,20 @@ class TrajectoryDenoiser(nn.Module):
             feats = layer(feats, signal=signal, x_rot=rots)
             if i < len(self.self_lang):
                 feats = self.self_lang[i](feats, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[1 + i])
-        pos_f, rot_f = feats, feats
-        for layer in self.pos_branch:
-            pos_f = layer(pos_f, signal=signal, x_rot=rots)
+        # Only the trajectory tokens' outputs are read after the branches, so their last layer
+        # computes those alone (the FPS tokens still serve as keys and values): exact, ~14 % of a step.
+        pos_f = self._branch(self.pos_branch, feats, signal, rots, p)
         if self.latent:
-            pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
+            pos_f = self.pos_lang(pos_f, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
             return self.latent_head(pos_f), None, None
-        for layer in self.rot_branch:
-            rot_f = layer(rot_f, signal=signal, x_rot=rots)
-        pos_f = self.pos_lang(pos_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
-        rot_f = self.rot_lang(rot_f[:, :p], context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 2])
+        rot_f = self._branch(self.rot_branch, feats, signal, rots, p)
+        pos_f = self.pos_lang(pos_f, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
+        rot_f = self.rot_lang(rot_f, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 2])
         return self.pos_head(pos_f), self.rot_head(rot_f), self.open_head(pos_f)
+
+    @staticmethod
+    def _branch(layers, feats, signal, rots, p: int) -> torch.Tensor:
+        """A position/rotation branch over [trajectory; FPS] tokens -> the p trajectory tokens."""
+        for i, layer in enumerate(layers):
+            feats = layer(feats, signal=signal, x_rot=rots, queries=p if i == len(layers) - 1 else None)
+        return feats[:, :p]

@@ -94,10 +94,15 @@ class AttentionLayer(nn.Module):
         self.adaln = AdaLN(dim) if conditioned else None
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None):
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None):
+        """``queries``: in self-attention, return only the first ``queries`` tokens (all still
+        serve as keys and values): exact, and cheaper when the rest would be discarded."""
         q = x if self.adaln is None else self.adaln(x, signal)
         ctx = q if context is None else context
         c_rot = x_rot if context is None else c_rot
+        if queries is not None:
+            x, q = x[:, :queries], q[:, :queries]
+            x_rot = None if x_rot is None else tuple(r[:, :queries] for r in x_rot)
         return self.norm(x + self.attn(q, ctx, ctx, x_rot, c_rot, context_mask, kv))
 
 
@@ -122,8 +127,8 @@ class Block(nn.Module):
         self.attn = AttentionLayer(dim, heads, conditioned)
         self.ffn = FeedForwardLayer(dim, conditioned=conditioned)
 
-    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None):
-        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask, kv), signal)
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None):
+        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask, kv, queries), signal)
 
     def context_kv(self, context, c_rot=None):
         return self.attn.attn.project_kv(context, c_rot)
