@@ -165,8 +165,35 @@ def test_precomputed_targets_equal_recomputed(processed):
 
     fi, s, e = stored.index[1]
     with h5py.File(dst / stored.files[fi], "r") as h:
-        ref = sample_targets(h["robot_obs"][:], s, e, 20)
+        assert h["targets"].attrs["source"] == "actions"
+        ref = sample_targets(h["robot_obs"][:], s, e, 20, h["actions"][:], "actions")
+        states = sample_targets(h["robot_obs"][:], s, e, 20)
     torch.testing.assert_close(stored[1]["trajectory"], torch.from_numpy(ref["trajectory"]).float())
+    # the commanded poses lead the observed ones: the two sources differ
+    assert np.abs(ref["abs_xyz"] - states["abs_xyz"]).max() > 1e-3
+
+
+def test_state_targets_are_3dda_and_settings_do_not_mix(processed, tmp_path):
+    """``--targets states`` resamples the observed TCP poses (3DDA); resuming into a folder with
+    the other setting is refused instead of mixing the two."""
+    src, dst, _ = processed
+    from el3dd_core.geometry.trajectory import sample_targets
+
+    out = tmp_path / "states"
+    meta = preprocess(src, out, PreprocessConfig(targets="states"))
+    assert meta["targets"] == "states"
+    ds = EpisodeDataset(out, DatasetConfig())
+    fi, s, e = ds.index[1]
+    with h5py.File(out / ds.files[fi], "r") as h:
+        ref = sample_targets(h["robot_obs"][:], s, e, 20)
+    torch.testing.assert_close(ds[1]["trajectory"], torch.from_numpy(ref["trajectory"]).float())
+    with pytest.raises(DataError, match="--targets states"):
+        preprocess(src, out, PreprocessConfig(targets="actions"))
+    with pytest.raises(DataError, match="--targets must be"):
+        PreprocessConfig(targets="commands")
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "preprocess", str(src), "--out", str(tmp_path / "x"),
+                        "--targets", "commands", "--text-encoders", "none"], capture_output=True, text=True)
+    assert r.returncode == 1 and "--targets must be" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_feature_cache(processed, tiny_rn_name):

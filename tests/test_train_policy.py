@@ -156,7 +156,7 @@ def test_frame_observations_give_every_frame_a_sample(h5data):
 
     f0, s0, e0 = keyed.index[0]
     every._file(f0)
-    fresh = sample_targets(every._small[f0]["robot_obs"], s0, e0, 20)
+    fresh = sample_targets(every._small[f0]["robot_obs"], s0, e0, 20, every._small[f0]["actions"], every.target_source)
     np.testing.assert_allclose(fresh["trajectory"], keyed[0]["trajectory"].numpy(), atol=1e-5)
     assert meta["files"]
     with pytest.raises(ValueError, match="observations"):

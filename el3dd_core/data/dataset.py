@@ -89,6 +89,8 @@ class EpisodeDataset(torch.utils.data.Dataset):
             raise DataError(f"{self.root}: not a preprocessed el3dd dataset (no meta.json); run el3dd preprocess first")
         self.meta = json.loads(meta_path.read_text())
         self.files = list(files if files is not None else self.meta["files"])
+        # Datasets written before the choice existed have state targets (3DDA's).
+        self.target_source = self.meta.get("targets", "states")
         self.index: list[tuple[int, int, int]] = []
         for fi, name in enumerate(self.files):
             with h5py.File(self.root / name, "r") as h:
@@ -133,7 +135,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
                 if "cache" in gone:
                     gone["cache"].close()
             h = self._handles[fi] = h5py.File(self.root / self.files[fi], "r")
-            small = {"robot_obs": h["robot_obs"][:], "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"])}
+            small = {"robot_obs": h["robot_obs"][:], "actions": h["actions"][:], "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"])}
             t = h.get("targets")
             if t is not None and int(t.attrs["num_poses"]) == self.cfg.num_poses:  # else recomputed per sample
                 small["targets"] = {int(a): j for j, a in enumerate(t["start"][:])}
@@ -191,7 +193,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}
         else:
-            tg = sample_targets(robot, s, e, self.cfg.num_poses)
+            tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source)
         sample = {
             "pcd": pts,
             "curr_gripper": torch.from_numpy(np.concatenate([pos[s], euler_to_6d(eul[s]), [float(opn[s])]])).float()[None],

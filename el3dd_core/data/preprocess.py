@@ -18,7 +18,7 @@ import numpy as np
 
 from el3dd_core.data.embeddings import embedding_file, write_embeddings
 from el3dd_core.data.calvin_split import DataError, Segment, check_task, read_frame, read_segments, resolve_split, scene_of
-from el3dd_core.geometry.trajectory import keyposes, sample_intervals, sample_targets
+from el3dd_core.geometry.trajectory import TARGET_SOURCES, keyposes, sample_intervals, sample_targets
 from el3dd_core.io import atomic_path, write_json
 from el3dd_core.sim import cameras as C
 
@@ -29,10 +29,15 @@ VECTOR_KEYS = ("robot_obs", "scene_obs", "actions", "rel_actions")
 
 @dataclass
 class PreprocessConfig:
+    """targets: what the trajectory targets resample: "actions" (the commanded absolute poses, which
+    is what a policy's output is executed as) or "states" (3DDA: the observed TCP poses, which lag
+    the commands and stop one step short of each segment's success). See ``sample_targets``."""
+
     split: str = "training"
     num_poses: int = 20  # resampled poses per keypose-to-keypose trajectory, the first then dropped
     skip_bad: bool = False
     compression: str = "lzf"
+    targets: str = "actions"
 
     def __post_init__(self):
         if self.split not in ("training", "validation"):
@@ -41,6 +46,8 @@ class PreprocessConfig:
             raise DataError(f"--num-poses must be in 3..200, got {self.num_poses}")
         if self.compression not in ("lzf", "gzip", "none"):
             raise DataError(f"--compression must be lzf, gzip or none, got {self.compression!r}")
+        if self.targets not in TARGET_SOURCES:
+            raise DataError(f"--targets must be {' or '.join(TARGET_SOURCES)}, got {self.targets!r}")
 
 
 @dataclass
@@ -87,9 +94,10 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
             h.create_dataset("keyposes", data=keys)
             # Training targets, precomputed so that a training step only reads them.
             pairs = sample_intervals(keys)
-            targets = [sample_targets(robot, a, b, cfg.num_poses) for a, b in pairs]
+            targets = [sample_targets(robot, a, b, cfg.num_poses, stack["actions"], cfg.targets) for a, b in pairs]
             g = h.create_group("targets")
             g.attrs["num_poses"] = cfg.num_poses
+            g.attrs["source"] = cfg.targets
             g.create_dataset("start", data=np.array([a for a, _ in pairs], dtype=np.int64))
             g.create_dataset("end", data=np.array([b for _, b in pairs], dtype=np.int64))
             for k in ("trajectory", "open", "abs_xyz"):
@@ -97,6 +105,7 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
     rel = np.concatenate([tg["trajectory"][:, :3] for tg in targets]) if targets else np.zeros((1, 3))
     lo, hi = rel.min(0), rel.max(0)
     return {"index": seg.index, "file": str(out.relative_to(dst)), "frames": t, "task": seg.task,
+            "num_poses": cfg.num_poses, "targets": cfg.targets,
             "instruction": seg.instruction, "keyposes": len(keys), "rel_min": lo.tolist(), "rel_max": hi.tolist(),
             "actions_sum": stack["actions"].sum(0).tolist(), "actions_sq": (stack["actions"] ** 2).sum(0).tolist(),
             "actions_min": stack["actions"].min(0).tolist(), "actions_max": stack["actions"].max(0).tolist()}
@@ -120,6 +129,7 @@ def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessCo
         have = json.loads(meta_path.read_text())
         if have.get("source") != str(split_dir.resolve()):
             raise DataError(f"{dst}: holds data preprocessed from {have.get('source')}; choose another --out")
+        _check_settings(dst, have, cfg)
     segments = read_segments(split_dir)
     if not segments:
         raise DataError(f"{split_dir}: has no language annotations")
@@ -129,6 +139,7 @@ def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessCo
         sp = _summary_path(dst, seg)
         if sp.exists() and episode_path(dst, seg).exists():
             summaries[seg.index] = json.loads(sp.read_text())
+            _check_settings(dst, summaries[seg.index], cfg)
             if on_segment:
                 on_segment(summaries[seg.index])
         else:
@@ -165,6 +176,14 @@ def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessCo
     return meta
 
 
+def _check_settings(dst: Path, have: dict, cfg: PreprocessConfig) -> None:
+    """Resuming must not mix targets of two settings in one dataset."""
+    got = (int(have.get("num_poses", cfg.num_poses)), have.get("targets", "states"))
+    if got != (cfg.num_poses, cfg.targets):
+        raise DataError(f"{dst}: holds data preprocessed with --num-poses {got[0]} --targets {got[1]}; "
+                        f"choose another --out for --num-poses {cfg.num_poses} --targets {cfg.targets}")
+
+
 def _convert(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfig) -> dict | str:
     try:
         return write_segment(split_dir, dst, seg, cfg)
@@ -186,7 +205,7 @@ def _meta(split_dir: Path, dst: Path, cfg: PreprocessConfig, summaries: list[dic
     write_json(dst / "instructions.json", instructions)
     return {
         "schema_version": SCHEMA_VERSION, "source": str(split_dir.resolve()), "split": cfg.split,
-        "num_poses": cfg.num_poses, "segments": len(summaries), "frames": frames,
+        "num_poses": cfg.num_poses, "targets": cfg.targets, "segments": len(summaries), "frames": frames,
         "files": [s["file"] for s in summaries], "bad_segments": bad,
         # Relative-to-gripper trajectory bounds padded by 1 cm, as 3DDA pads its CALVIN bounds.
         "position_bounds": {"min": (lo - 0.01).tolist(), "max": (hi + 0.01).tolist()},

@@ -68,17 +68,34 @@ def relative_targets(xyz: np.ndarray, tcp_euler_traj: np.ndarray, current_pos: n
     return rel_xyz, matrix_to_6d(euler_to_matrix(rel_euler))
 
 
-def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int = 20) -> dict[str, np.ndarray]:
+TARGET_SOURCES = ("actions", "states")
+
+
+def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int = 20, actions: np.ndarray | None = None,
+                   source: str = "states") -> dict[str, np.ndarray]:
     """The training target of the sample observed at ``start``: the resampled trajectory to ``end``.
 
-    ``trajectory`` (P, 9) = xyz relative to the gripper at ``start`` + 6D relative rotation;
-    ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3). Uses robot_obs' TCP pose and its
-    last gripper action (index 14).
+    ``source`` is what is resampled: ``"states"`` (3DDA: the observed TCP poses of ``robot_obs`` and
+    its last gripper action, index 14) or ``"actions"`` (the commanded absolute poses and gripper of
+    CALVIN's ``actions``, frames ``start..end``). Why both: a policy's poses are executed as
+    absolute *commands*, and the arm lags its commands; a segment ends the step before its task is
+    solved, so the observed states stop short of success. On the desk, replaying perfect
+    state targets solves 8 of 40 subtasks, action targets 37 (docs/benchmarks.md, "Replay").
+
+    ``trajectory`` (P, 9) = xyz relative to the gripper's *observed* pose at ``start`` + 6D
+    relative rotation; ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3).
     """
     from el3dd_core.geometry.rotations import matrix_to_euler
 
-    pos, eul, opn = robot_obs[:, :3], robot_obs[:, 3:6], robot_obs[:, 14] > 0
-    xyz, mats, opens = resample(pos, eul, opn, start, end, num_poses)
+    if source not in TARGET_SOURCES:
+        raise ValueError(f"target source must be one of {', '.join(TARGET_SOURCES)}, got {source!r}")
+    pos, eul = robot_obs[:, :3], robot_obs[:, 3:6]
+    if source == "actions":
+        if actions is None:
+            raise ValueError("action targets need the segment's actions")
+        xyz, mats, opens = resample(actions[:, :3], actions[:, 3:6], actions[:, 6] > 0, start, end, num_poses)
+    else:
+        xyz, mats, opens = resample(pos, eul, robot_obs[:, 14] > 0, start, end, num_poses)
     rel_xyz, rel_rot = relative_targets(xyz, matrix_to_euler(mats), pos[start], eul[start])
     return {"trajectory": np.concatenate([rel_xyz, rel_rot], axis=-1), "open": opens, "abs_xyz": xyz}
 
