@@ -6,8 +6,8 @@ plan: relative poses added back onto a gripper pose, one absolute pose per env s
 then the next interval. The oracle then says whether the segment's task was solved.
 
 This is the ceiling of any policy trained on these targets, so it is the first thing to check
-about a dataset. On the desk it exposed that state targets stop short of success (8 of 40
-subtasks solved) where action targets do not (37 of 40); docs/benchmarks.md, "Replay".
+about a dataset. On the desk it exposed that state targets stop short of success (7 of 40
+subtasks solved) where action targets do not (37 of 40); docs/benchmarks.md, "perfect-plan replay".
 """
 
 from __future__ import annotations

@@ -80,7 +80,7 @@ def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int =
     CALVIN's ``actions``, frames ``start..end``). Why both: a policy's poses are executed as
     absolute *commands*, and the arm lags its commands; a segment ends the step before its task is
     solved, so the observed states stop short of success. On the desk, replaying perfect
-    state targets solves 8 of 40 subtasks, action targets 37 (docs/benchmarks.md, "Replay").
+    state targets solves 7 of 40 subtasks, action targets 37 (docs/benchmarks.md, "perfect-plan replay").
 
     ``trajectory`` (P, 9) = xyz relative to the gripper's *observed* pose at ``start`` + 6D
     relative rotation; ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3).
