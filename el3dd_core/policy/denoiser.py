@@ -93,7 +93,7 @@ class TrajectoryDenoiser(nn.Module):
             if i < len(self.self_lang):
                 feats = self.self_lang[i](feats, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[1 + i])
         # Only the trajectory tokens' outputs are read after the branches, so their last layer
-        # computes those alone (the FPS tokens still serve as keys and values): exact, ~14 % of a step.
+        # computes those alone (the FPS tokens still serve as keys and values): exact, 12 % of a step's FLOPs.
         pos_f = self._branch(self.pos_branch, feats, signal, rots, p)
         if self.latent:
             pos_f = self.pos_lang(pos_f, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
