@@ -116,3 +116,14 @@ def test_preprocessing_geometry_needs_no_simulator():
 
     code = "import sys, el3dd_core.sim.cameras, el3dd_core.data.preprocess; assert 'pybullet' not in sys.modules"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_panda_is_drawn_with_its_collision_meshes(desk):
+    """The CPU renderer's cost is per triangle: the ~100k-triangle visual meshes tripled frame time."""
+    import os
+    import pybullet as pb
+
+    shapes = pb.getVisualShapeData(desk.bodies.robot, physicsClientId=desk.client)
+    meshes = [s[4].decode() for s in shapes if s[2] == pb.GEOM_MESH]
+    assert len(meshes) >= 8
+    assert all("collision" in m and os.path.exists(m) for m in meshes), meshes

@@ -3,6 +3,12 @@
 The table is written as URDF text from the boxes of ``layout.py`` because URDF is the one
 format where pybullet gives named links and joints with limits; it is generated into a
 temporary file at start-up, so the package carries no asset files besides pybullet_data's Panda.
+
+The Panda is drawn with its collision meshes (3.4k triangles) instead of its visual meshes
+(~100k): pybullet's CPU renderer rasterises every triangle, so the visual meshes made a
+two-camera frame cost 70 ms instead of 23 ms, and the robot covers few pixels of either camera
+(mean RGB change 1.2/255 static, 1.0/255 gripper). Physics is unchanged: it always used the
+collision meshes.
 """
 
 from __future__ import annotations
@@ -21,6 +27,15 @@ ARM_JOINTS = tuple(range(7))
 FINGER_JOINTS = (9, 10)
 TCP_LINK = 11  # panda_grasptarget: between the finger pads
 HAND_LINK = 8
+
+
+def panda_urdf() -> str:
+    """pybullet_data's Panda URDF with absolute mesh paths and the collision meshes as visuals."""
+    root = os.path.join(pybullet_data.getDataPath(), "franka_panda", "meshes")
+    with open(PANDA_URDF) as f:
+        text = f.read()
+    text = text.replace("package://meshes/visual/", "package://meshes/collision/")
+    return text.replace("package://meshes/", root + os.sep)
 
 
 def _boxes_xml(boxes: list[L.Box], name: str) -> str:
@@ -132,7 +147,10 @@ def build_desk(client: int, time_step: float = 1.0 / 120.0) -> DeskBodies:
             with open(bpath, "w") as f:
                 f.write(block_urdf(color))
             blocks[color] = pb.loadURDF(bpath, [0, 0, 1], physicsClientId=client)
-    robot = pb.loadURDF(PANDA_URDF, L.ROBOT_BASE_POS, useFixedBase=True, physicsClientId=client)
+        rpath = os.path.join(tmp, "panda.urdf")
+        with open(rpath, "w") as f:
+            f.write(panda_urdf())
+        robot = pb.loadURDF(rpath, L.ROBOT_BASE_POS, useFixedBase=True, physicsClientId=client)
     for j in FINGER_JOINTS:
         pb.changeDynamics(robot, j, lateralFriction=1.5, spinningFriction=0.01, physicsClientId=client)
     links = {"base_link": -1}
