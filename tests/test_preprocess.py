@@ -237,3 +237,26 @@ def test_augmentation_varies_by_round_and_repeats_within_one(processed):
     ds.augment_round = 2
     others.append(ds[0]["rgb"])
     assert any(not torch.equal(a, o) for o in others)  # a new round draws a new rescale
+
+
+def test_small_file_pool_closes_files_and_gives_the_same_samples(processed):
+    """Datasets with more files than the descriptor limit allows read through a small pool of open
+    files; evicted files are closed (the cheap way) and reopened, and samples do not change."""
+    _, dst, _ = processed
+    all_open = EpisodeDataset(dst, DatasetConfig())
+    assert all_open._max_open == len(all_open.files) >= 2
+    pooled = EpisodeDataset(dst, DatasetConfig())
+    pooled._max_open = 1
+    order = [i for i in range(len(pooled)) for _ in range(2)][::-1] + list(range(len(pooled)))
+    for i in order:
+        a, b = all_open[i], pooled[i]
+        assert len(pooled._handles) == 1 and set(pooled._datasets) == set(pooled._handles)
+        for k in ("pcd", "rgb", "trajectory", "curr_gripper"):
+            torch.testing.assert_close(a[k], b[k])
+    assert len(pooled._small) == len(pooled.files)  # the small arrays outlive their file's handle
+    closed = [fi for fi in range(len(pooled.files)) if fi not in pooled._handles]
+    assert closed  # evicted files were really closed: HDF5 refuses to reopen an open file for writing
+    for fi in list(all_open._handles):
+        all_open._close(fi)
+    with h5py.File(dst / pooled.files[closed[0]], "r+") as h:
+        assert "rgb_static" in h

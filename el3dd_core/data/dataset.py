@@ -117,49 +117,85 @@ class EpisodeDataset(torch.utils.data.Dataset):
         # The augmentation of sample i is drawn from (seed, i, augment_round): the trainer sets the
         # round to the step number, so every step sees fresh draws and a resumed run the same ones.
         self.augment_round = 0
-        self._handles: dict[int, h5py.File] = {}
-        self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each)
+        self._handles: dict[int, h5py.File] = {}  # open files, least recently used first
+        self._datasets: dict[int, dict] = {}  # their image/depth datasets (and feature-cache file)
+        self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each), kept
         self._pid = None
+        self._max_open = self._pool_size()
 
     def __len__(self) -> int:
         return len(self.index)
 
+    # Open h5 files kept at once when not all of them can be. Closing a file costs in proportion to
+    # the files open (HDF5: ~2 ms with 64 open, ~18 ms with 512), so there are two regimes: every
+    # file stays open when the descriptor limit allows it (no close ever), else a small pool.
+    # Handles are opened without a chunk cache: every chunk is one frame, read once per sample.
+    SMALL_POOL = 64
+
+    def _pool_size(self) -> int:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+        per_file = 2 if self.cfg.feature_cache else 1
+        fits = soft == resource.RLIM_INFINITY or len(self.files) * per_file <= soft // 2
+        return max(len(self.files), 1) if fits else self.SMALL_POOL
+
     def _file(self, fi: int) -> h5py.File:
+        """The open handle of file ``fi``; its small per-file arrays are in ``self._small[fi]``.
+
+        The small arrays (robot states, actions, stored targets, camera parameters: a few kB per
+        file) are read once and kept for the dataset's lifetime, even when the handle is closed."""
         if self._pid != os.getpid():  # a DataLoader worker: never share h5 handles across processes
-            self._handles, self._small, self._pid = {}, {}, os.getpid()
-        if fi not in self._handles:
-            if len(self._handles) >= self.MAX_OPEN_FILES:  # bound memory and file descriptors
-                old = next(iter(self._handles))
-                self._handles.pop(old).close()
-                gone = self._small.pop(old, {})
-                if "cache" in gone:
-                    gone["cache"].close()
-            h = self._handles[fi] = h5py.File(self.root / self.files[fi], "r")
-            small = {"robot_obs": h["robot_obs"][:], "actions": h["actions"][:], "instruction": str(h.attrs["instruction"]), "task": str(h.attrs["task"])}
-            t = h.get("targets")
-            if t is not None and int(t.attrs["num_poses"]) == self.cfg.num_poses:  # else recomputed per sample
-                small["targets"] = {int(a): j for j, a in enumerate(t["start"][:])}
-                small["target_arrays"] = {k: t[k][:] for k in ("trajectory", "open", "abs_xyz")}
-            for cam in self.cfg.cameras:
-                small[f"rgb_{cam}"], small[f"depth_{cam}"] = h[f"rgb_{cam}"], h[f"depth_{cam}"]  # cached handles
-                small[f"K_{cam}"] = torch.from_numpy(h[f"intrinsics_{cam}"][:]).float()
-                small[f"T_{cam}"] = torch.from_numpy(h[f"T_world_cam_{cam}"][:]).float()
-            if self.cfg.feature_cache:
-                from el3dd_core.data.feature_cache import cache_path
+            self._handles, self._datasets, self._pid = {}, {}, os.getpid()
+        h = self._handles.get(fi)
+        if h is not None:
+            self._handles[fi] = self._handles.pop(fi)  # most recently used last
+            return h
+        if len(self._handles) >= self._max_open:  # bound file descriptors: close the least recently used
+            self._close(next(iter(self._handles)))
+        h = self._handles[fi] = h5py.File(self.root / self.files[fi], "r", rdcc_nbytes=0)
+        handles = {}
+        for cam in self.cfg.cameras:
+            handles[f"rgb_{cam}"], handles[f"depth_{cam}"] = h[f"rgb_{cam}"], h[f"depth_{cam}"]
+        if self.cfg.feature_cache:
+            from el3dd_core.data.feature_cache import cache_path
 
-                c = h5py.File(cache_path(self.root, self.cfg.feature_cache, self.files[fi]), "r")
-                small["cache"] = c
-                small["cache_rows"] = {int(t): j for j, t in enumerate(c["frames"][:])}
-            self._small[fi] = small
-        return self._handles[fi]
+            handles["cache"] = h5py.File(cache_path(self.root, self.cfg.feature_cache, self.files[fi]), "r", rdcc_nbytes=0)
+        self._datasets[fi] = handles
+        if fi not in self._small:
+            self._small[fi] = self._read_small(h, handles)
+        return h
 
-    MAX_OPEN_FILES = 64
+    def _close(self, fi: int) -> None:
+        """Close file ``fi``. Not ``h5py.File.close()``: that first enumerates every open HDF5
+        object of the process (22 ms per close with 512 files open); we hold no objects of this
+        file but the dataset handles dropped here, so closing the file id alone is enough."""
+        data = self._datasets.pop(fi, {})
+        cache = data.pop("cache", None)
+        data.clear()
+        self._handles.pop(fi).id.close()
+        if cache is not None:
+            cache.id.close()
 
-    def _camera(self, h: h5py.File, small: dict, cam: str, t: int) -> tuple[torch.Tensor | None, torch.Tensor]:
+    def _read_small(self, h: h5py.File, handles: dict) -> dict:
+        small = {"robot_obs": h["robot_obs"][:], "actions": h["actions"][:], "instruction": str(h.attrs["instruction"]),
+                 "task": str(h.attrs["task"])}
+        t = h.get("targets")
+        if t is not None and int(t.attrs["num_poses"]) == self.cfg.num_poses:  # else recomputed per sample
+            small["targets"] = {int(a): j for j, a in enumerate(t["start"][:])}
+            small["target_arrays"] = {k: t[k][:] for k in ("trajectory", "open", "abs_xyz")}
+        for cam in self.cfg.cameras:
+            small[f"K_{cam}"] = torch.from_numpy(h[f"intrinsics_{cam}"][:]).float()
+            small[f"T_{cam}"] = torch.from_numpy(h[f"T_world_cam_{cam}"][:]).float()
+        if "cache" in handles:
+            small["cache_rows"] = {int(t): j for j, t in enumerate(handles["cache"]["frames"][:])}
+        return small
+
+    def _camera(self, data: dict, small: dict, cam: str, t: int) -> tuple[torch.Tensor | None, torch.Tensor]:
         """(rgb (3, h, w) or None when features are cached, world points (3, h, w)) of one camera."""
         size, (lo, hi) = self.cfg.resize, self.cfg.crop
-        rgb = None if "cache" in small else prepare_rgb(small[f"rgb_{cam}"][t], size, (lo, hi))
-        depth = torch.from_numpy(small[f"depth_{cam}"][t].astype(np.float32))[None]
+        rgb = None if "cache" in data else prepare_rgb(data[f"rgb_{cam}"][t], size, (lo, hi))
+        depth = torch.from_numpy(data[f"depth_{cam}"][t].astype(np.float32))[None]
         pts = lift_depth(depth, small[f"K_{cam}"][t : t + 1], small[f"T_{cam}"][t : t + 1])
         if pts.shape[-1] != size:
             pts = F.interpolate(pts, size=(size, size), mode="nearest")
@@ -180,11 +216,11 @@ class EpisodeDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         fi, s, e = self.index[i]
-        h = self._file(fi)
-        small = self._small[fi]
+        self._file(fi)
+        small, data = self._small[fi], self._datasets[fi]
         robot = small["robot_obs"]
         pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
-        rgbs, ptss = zip(*(self._camera(h, small, c, s) for c in self.cfg.cameras))
+        rgbs, ptss = zip(*(self._camera(data, small, c, s) for c in self.cfg.cameras))
         pts = torch.stack(ptss)
         rgb = None if rgbs[0] is None else torch.stack(rgbs)
         if self.cfg.augment == "rescale":
@@ -206,7 +242,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if rgb is not None:
             sample["rgb"] = rgb
         else:
-            c, row = small["cache"], small["cache_rows"][s]
+            c, row = data["cache"], small["cache_rows"][s]
             sample["features"] = {lv: torch.stack([torch.from_numpy(c[f"{cam}/{lv}"][row]).float() for cam in self.cfg.cameras])
                                   for lv in c.attrs["levels"]}
         for name, (_, feats, masks) in self.embeddings.items():
