@@ -328,3 +328,25 @@ def test_latent_sampling_is_not_clipped_to_the_action_range():
     inputs = m.prepare_inputs(torch.rand(1, 2, 3, s, s), torch.zeros(1, 1, 10), torch.randn(1, 1, 512), None, torch.rand(1, 2, 3, s, s))
     m.sample(inputs, torch.Generator().manual_seed(0))
     assert seen["z"].abs().max() * m.vae.cfg.scale_factor > 1.5
+
+
+def test_latent_training_reaches_the_noise_sampling_starts_from():
+    """Bug: latent diffusion reused 3DDA's position schedule (scaled_linear, 25 steps), which ends at
+    alpha_bar = 0.83: training never saw more than 0.41 of noise, sampling starts from pure noise,
+    and a trained latent policy's samples were worse than staying still. Its own schedule ends near
+    pure noise; a config saved before the field existed still loads with the schedule it was trained on."""
+    from el3dd_core.vae.configuration import VAEConfig as V
+
+    cfg = PolicyConfig(**TINY_POLICY, diffusion="latent", vae=V(**TINY_VAE).to_dict())
+    m = DiffuserActor(cfg)
+    assert float(m.latent_scheduler.alphas_cumprod[-1]) < 0.01
+    assert float(m.pos_scheduler.alphas_cumprod[-1]) > 0.8  # 3DDA's action schedule is kept as it is
+    assert m.latent_scheduler.cfg.clip_sample_range is None
+    again = PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again.latent_scheduler == cfg.latent_scheduler
+    old = cfg.to_dict()
+    del old["latent_scheduler"]
+    legacy = PolicyConfig.from_dict(old)
+    assert legacy.latent_scheduler.beta_schedule == "scaled_linear" and legacy.latent_scheduler.clip_sample_range is None
+    t, _, _ = m.draw_noise(4096, torch.Generator().manual_seed(0))
+    assert int(t.max()) == m.latent_scheduler.cfg.num_train_timesteps - 1

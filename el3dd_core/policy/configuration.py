@@ -38,6 +38,14 @@ class PolicyConfig:
         images) or "pose" (also its world pose and open state, 10 values, embedded and added to the
         conditioning signal: on a fixed desk a small from-scratch model learns where the drawer,
         slider and switches are from these far faster than from pixels; not translation invariant).
+    latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2``,
+        epsilon prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
+        over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,
+        while sampling starts from pure N(0, I) latents; a latent policy trained that way denoised
+        a training-like start to 14 mm but pure noise to 55 mm (worse than staying still, gripper at
+        chance). The cosine schedule ends at alpha_bar ~ 0. Latents have unit variance, not a
+        [-1, 1] range, so the predicted clean latent is never clipped. Configs saved before this
+        field existed load with the position schedule (unclipped), as they were trained.
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -70,6 +78,8 @@ class PolicyConfig:
     sbert_combine: str = "concat"
     diffusion: str = "action"
     vae: dict | None = None
+    latent_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(
+        beta_schedule="squaredcos_cap_v2", clip_sample_range=None))
     latent_position: str = "gripper"
     proprio: str = "position"
 
@@ -78,6 +88,8 @@ class PolicyConfig:
             self.position_scheduler = SchedulerConfig(**self.position_scheduler)
         if isinstance(self.rotation_scheduler, dict):
             self.rotation_scheduler = SchedulerConfig(**self.rotation_scheduler)
+        if isinstance(self.latent_scheduler, dict):
+            self.latent_scheduler = SchedulerConfig(**self.latent_scheduler)
         self.position_bounds = tuple(tuple(float(v) for v in b) for b in self.position_bounds)
         if self.backbone not in ("clip_rn50", "cnn", "lseg"):
             raise ValueError(f"backbone must be 'clip_rn50', 'lseg' or 'cnn', got {self.backbone!r}")
@@ -110,6 +122,8 @@ class PolicyConfig:
             raise ValueError(f"proprio must be 'position' or 'pose', got {self.proprio!r}")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:
             raise ValueError("inference_steps must be in 1..num_train_timesteps")
+        if self.diffusion == "latent" and not 1 <= self.inference_steps <= self.latent_scheduler.num_train_timesteps:
+            raise ValueError("inference_steps must be in 1..latent_scheduler.num_train_timesteps")
 
     @property
     def tokens_per_camera(self) -> int:
@@ -127,6 +141,10 @@ class PolicyConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+        if d.get("diffusion") == "latent" and "latent_scheduler" not in d:  # saved before the field existed
+            pos = d.get("position_scheduler") or asdict(cls().position_scheduler)
+            pos = pos if isinstance(pos, dict) else asdict(pos)
+            d = {**d, "latent_scheduler": {**pos, "clip_sample_range": None}}
         return cls(**d)
 
     def differences(self, other: "PolicyConfig") -> list[str]:

@@ -38,12 +38,8 @@ class DiffuserActor(nn.Module):
 
             self.vae = TrajectoryVAE(VAEConfig.from_dict(cfg.vae)).requires_grad_(False).eval()
         self.pos_scheduler = NoiseScheduler(cfg.position_scheduler)
-        if self.vae is not None:
-            # The position schedule, never clipped: latents have unit variance, not a [-1, 1] range,
-            # and clipping the predicted clean latent to +-1 at every step wrecks the sample.
-            from dataclasses import replace
-
-            self.latent_scheduler = NoiseScheduler(replace(cfg.position_scheduler, clip_sample_range=None))
+        if self.vae is not None:  # its own schedule: see PolicyConfig.latent_scheduler
+            self.latent_scheduler = NoiseScheduler(cfg.latent_scheduler)
         self.rot_scheduler = NoiseScheduler(cfg.rotation_scheduler)
         lo, hi = cfg.position_bounds
         self.register_buffer("pos_lo", torch.tensor(lo), persistent=False)
@@ -95,7 +91,8 @@ class DiffuserActor(nn.Module):
     def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> tuple:
         """(t, eps_pos, eps_rot) for a batch: drawn outside the loss so that a data-parallel run can
         draw the global batch's noise once and give each rank its slice."""
-        t = torch.randint(0, self.pos_scheduler.cfg.num_train_timesteps, (batch_size,), generator=generator)
+        sched = self.latent_scheduler if self.vae is not None else self.pos_scheduler
+        t = torch.randint(0, sched.cfg.num_train_timesteps, (batch_size,), generator=generator)
         if self.vae is not None:  # (t, latent noise, an empty rotation slot)
             eps = torch.randn((batch_size, self.cfg.vae["latent_tokens"], self.cfg.vae["latent_dim"]), generator=generator)
             return t, eps, torch.zeros(batch_size, 0)
