@@ -321,25 +321,28 @@ def test_latent_sampling_is_not_clipped_to_the_action_range():
     m = DiffuserActor(PolicyConfig(**TINY_POLICY, diffusion="latent", vae=V(**TINY_VAE).to_dict())).eval()
     assert m.latent_scheduler.cfg.clip_sample_range is None and m.pos_scheduler.cfg.clip_sample_range == 1.0
     seen = {}
-    m.denoiser.forward = lambda z, t, *a: (torch.zeros_like(z), None, None)  # predicts "no noise": z0 = z_t / sqrt(abar)
+    assert m.latent_scheduler.cfg.prediction_type == "sample"
+    m.denoiser.forward = lambda z, t, *a: (torch.full_like(z, 3.0), None, None)  # a clean latent at 3 sigma
     decode = m.vae.decode
     m.vae.decode = lambda z: seen.setdefault("z", z) is not None and decode(z)
     s = 32
     inputs = m.prepare_inputs(torch.rand(1, 2, 3, s, s), torch.zeros(1, 1, 10), torch.randn(1, 1, 512), None, torch.rand(1, 2, 3, s, s))
     m.sample(inputs, torch.Generator().manual_seed(0))
-    assert seen["z"].abs().max() * m.vae.cfg.scale_factor > 1.5
+    assert seen["z"].abs().max() * m.vae.cfg.scale_factor > 2.9  # clipping to +-1 would give 1
 
 
 def test_latent_training_reaches_the_noise_sampling_starts_from():
     """Bug: latent diffusion reused 3DDA's position schedule (scaled_linear, 25 steps), which ends at
     alpha_bar = 0.83: training never saw more than 0.41 of noise, sampling starts from pure noise,
     and a trained latent policy's samples were worse than staying still. Its own schedule ends near
-    pure noise; a config saved before the field existed still loads with the schedule it was trained on."""
+    pure noise (and predicts the clean latent there); a config saved before the field existed still
+    loads with the schedule it was trained on."""
     from el3dd_core.vae.configuration import VAEConfig as V
 
     cfg = PolicyConfig(**TINY_POLICY, diffusion="latent", vae=V(**TINY_VAE).to_dict())
     m = DiffuserActor(cfg)
     assert float(m.latent_scheduler.alphas_cumprod[-1]) < 0.01
+    assert m.latent_scheduler.cfg.prediction_type == "sample"  # epsilon is degenerate where alpha_bar ~ 0
     assert float(m.pos_scheduler.alphas_cumprod[-1]) > 0.8  # 3DDA's action schedule is kept as it is
     assert m.latent_scheduler.cfg.clip_sample_range is None
     again = PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))

@@ -38,14 +38,16 @@ class PolicyConfig:
         images) or "pose" (also its world pose and open state, 10 values, embedded and added to the
         conditioning signal: on a fixed desk a small from-scratch model learns where the drawer,
         slider and switches are from these far faster than from pixels; not translation invariant).
-    latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2``,
-        epsilon prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
+    latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2`` with
+        sample prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
         over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,
         while sampling starts from pure N(0, I) latents; a latent policy trained that way denoised
         a training-like start to 14 mm but pure noise to 55 mm (worse than staying still, gripper at
-        chance). The cosine schedule ends at alpha_bar ~ 0. Latents have unit variance, not a
-        [-1, 1] range, so the predicted clean latent is never clipped. Configs saved before this
-        field existed load with the position schedule (unclipped), as they were trained.
+        chance). The cosine schedule ends at alpha_bar ~ 1e-4, where epsilon prediction is
+        degenerate (the clean latent is recovered by dividing by sqrt(alpha_bar): unclipped samples
+        were metres off), so the denoiser predicts the clean latent. Latents have unit variance,
+        not a [-1, 1] range, so nothing is clipped. Configs saved before this field existed load
+        with the position schedule (unclipped), as they were trained.
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -79,7 +81,7 @@ class PolicyConfig:
     diffusion: str = "action"
     vae: dict | None = None
     latent_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(
-        beta_schedule="squaredcos_cap_v2", clip_sample_range=None))
+        beta_schedule="squaredcos_cap_v2", prediction_type="sample", clip_sample_range=None))
     latent_position: str = "gripper"
     proprio: str = "position"
 
