@@ -6,8 +6,11 @@ into its own folder under ``out`` and is skipped when its output is complete, or
 was interrupted, so running the demo again continues where it stopped.
 
 The time budget is split over the stages in fixed shares; the training stage is the one that
-absorbs it (``max_minutes``). On 2 cores, 30 minutes gives about 16 episodes of data and about
-15 minutes of policy training.
+absorbs it (``max_minutes``). On 2 cores, 30 minutes gives 16 episodes of data and 15 minutes of
+policy training. The episode count was set when rendering ran at ~8 frames/s per worker; since
+session 5 it runs at ~25, so collecting takes about a twelfth of the budget, not a quarter. More
+episodes did not help the policies (200 against 30 in the desk quality benchmark), so the count
+was kept and the demo simply finishes sooner.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ class DemoConfig:
             raise ValueError(f"--minutes must be positive, got {self.minutes}")
         if self.workers < 1 or self.chains < 1:
             raise ValueError("workers and chains must be >= 1")
-        if self.episodes is None:  # about a quarter of the budget on data: ~8 frames/s per worker
+        if self.episodes is None:  # see the module docstring
             self.episodes = max(2, int(self.minutes * 0.27 * self.workers))
         if self.train_minutes is None:  # half of it on the policy
             self.train_minutes = self.minutes * 0.5
