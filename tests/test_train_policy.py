@@ -178,3 +178,17 @@ def test_compiled_inference_matches_eager(tiny_policy, desk):
     np.testing.assert_allclose(a["xyz"], b["xyz"], atol=1e-4)
     with pytest.raises(ValueError, match="inference must be"):
         Policy.from_pretrained(tiny_policy / "final", inference="fast")
+
+
+def test_resume_refuses_another_policy_config(h5data, tmp_path):
+    """A run resumed under another config (another preset, or a default that changed since it started,
+    like the latent schedule in session 5) would silently train the weights under new rules: refused."""
+    import json
+
+    train(h5data, tmp_path / "r", _cfg(steps=2), policy_config=PolicyConfig(**TINY))
+    cfg_path = tmp_path / "r" / "checkpoints" / "step_00000002" / "config.json"
+    saved = json.loads(cfg_path.read_text())
+    saved["inference_steps"] = 4
+    cfg_path.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="inference_steps: 4 != 5"):
+        train(h5data, tmp_path / "r", _cfg(steps=4), resume=True, policy_config=PolicyConfig(**TINY))

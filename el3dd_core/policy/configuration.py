@@ -150,7 +150,8 @@ class PolicyConfig:
         return cls(**d)
 
     def differences(self, other: "PolicyConfig") -> list[str]:
-        a, b = self.to_dict(), other.to_dict()
+        # Through JSON, so that a config read back from config.json (lists) equals the one in memory (tuples).
+        a, b = json.loads(json.dumps(self.to_dict())), json.loads(json.dumps(other.to_dict()))
         return [f"{k}: {a[k]!r} != {b[k]!r}" for k in a if a[k] != b[k]]
 
 

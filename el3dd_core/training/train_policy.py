@@ -219,6 +219,12 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     if ckpt is not None:
         from safetensors.torch import load_file
 
+        raw = json.loads((ckpt / "config.json").read_text())
+        raw.pop("architecture", None)
+        saved = PolicyConfig.from_dict(raw)
+        if saved.differences(pcfg):  # e.g. a run started before a default changed
+            raise ValueError(f"{ckpt}: this run was trained with another policy config "
+                             f"({'; '.join(saved.differences(pcfg))}); resume with the options it was started with")
         model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)
         load_optimizer(opt, model, ckpt)
         if ema is not None and (ckpt / "ema.safetensors").exists():
