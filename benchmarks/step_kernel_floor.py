@@ -14,18 +14,16 @@ these kernels cannot be faster than the sum, whatever is fused around them.
 from __future__ import annotations
 
 import argparse
-import time
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from el3dd_core.policy.configuration import preset
 from el3dd_core.policy.modeling import DiffuserActor
-from policy_latency import _inputs
+from policy_latency import _inputs, _median_ms
 from report import emit
 
 # The ops as a dispatch mode sees them (above their decomposition into addmm / the flash kernel).
@@ -61,14 +59,9 @@ def _materialise(spec):
 
 
 def _median_us(fn, repeats: int) -> float:
-    for _ in range(5):
+    for _ in range(5):  # warm caches and allocator
         fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times) * 1e6)
+    return _median_ms(fn, repeats) * 1000
 
 
 def main() -> None:
