@@ -30,6 +30,15 @@ def _inputs(cfg, b=1):
             "text_mask": None, "gripper_pos": torch.zeros(b, 3)}
 
 
+def random_model(name: str):
+    """(config, model) of a preset with random weights (no download), seeded, in eval mode."""
+    cfg = preset(name)
+    if cfg.backbone == "clip_rn50":
+        cfg.backbone_weights = "random"
+    torch.manual_seed(0)
+    return cfg, DiffuserActor(cfg).eval()
+
+
 def _median_ms(fn, repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -48,11 +57,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = preset(args.preset)
-    if cfg.backbone == "clip_rn50":
-        cfg.backbone_weights = "random"
-    torch.manual_seed(0)
-    model = DiffuserActor(cfg).eval()
+    cfg, model = random_model(args.preset)
     inputs = _inputs(cfg)
     with torch.enable_grad():  # FlopCounterMode's module hooks need autograd (not no_grad or inference mode)
         with FlopCounterMode(display=False) as fc:

@@ -21,9 +21,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from el3dd_core.policy.configuration import preset
-from el3dd_core.policy.modeling import DiffuserActor
-from policy_latency import _inputs, _median_ms
+from policy_latency import _inputs, _median_ms, random_model
 from report import emit
 
 # The ops as a dispatch mode sees them (above their decomposition into addmm / the flash kernel).
@@ -72,11 +70,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = preset(args.preset)
-    if cfg.backbone == "clip_rn50":
-        cfg.backbone_weights = "random"
-    torch.manual_seed(0)
-    model = DiffuserActor(cfg).eval()
+    cfg, model = random_model(args.preset)
     x = torch.randn(1, cfg.num_poses, 3 + cfg.rotation_dim)
     t = torch.zeros(1, dtype=torch.long)
     with torch.enable_grad():
