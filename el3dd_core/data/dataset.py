@@ -167,9 +167,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
         return h
 
     def _close(self, fi: int) -> None:
-        """Close file ``fi``. Not ``h5py.File.close()``: that first enumerates every open HDF5
-        object of the process (22 ms per close with 512 files open); we hold no objects of this
-        file but the dataset handles dropped here, so closing the file id alone is enough."""
+        """Close file ``fi`` by its id. ``h5py.File.close()`` would first look up the file's open
+        objects; we hold none but the dataset handles dropped here, so the lookup is skipped. (The
+        close itself still costs in proportion to the files open: hence ``_pool_size``.)"""
         data = self._datasets.pop(fi, {})
         cache = data.pop("cache", None)
         data.clear()
