@@ -1,0 +1,134 @@
+"""Offline keypose errors of trained policies against two references that need no vision.
+
+For each policy (a RUN/final folder) and for the dataset's train and held-out episodes, the error of
+the sampled trajectory's last pose (the next keypose, which is what decides a subtask) is reported,
+mean and median, for all samples, the fixed-object tasks (drawer, slider, LED, lightbulb: where the
+target is a fixed part of the desk) and the rest (blocks). Two references:
+
+- stay still: the gripper does not move (the error is the distance to the keypose);
+- blind MLP: a 2-layer MLP from the instruction's S-BERT vector and the gripper's world pose and
+  open state to the 19 relative positions, trained with L1 (batch 64) on the same
+  training episodes, reported after it has seen 20k, 80k, 320k and 1.28M samples (``--mlp-samples``).
+  It sees no image, so what it reaches is a bar any vision policy must clear.
+
+The number of training samples each model has seen is reported beside its errors (steps x batch),
+because on 2 cores that, not the data, is what an hour buys.
+
+    python benchmarks/desk_offline_errors.py --data DATA --policy RUN1/final RUN2/final --out benchmarks/results/desk_offline_errors.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+from el3dd_core.policy.modeling import DiffuserActor
+from el3dd_core.training.train_policy import _collate, split_files
+from report import emit
+
+FIXED_OBJECT_TASKS = {"open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_led",
+                      "turn_off_led", "turn_on_lightbulb", "turn_off_lightbulb"}
+
+
+def summary(err: np.ndarray, fixed: np.ndarray) -> dict:
+    def stats(e):
+        return {"n": int(len(e)), "mean_mm": round(float(e.mean()), 1), "median_mm": round(float(np.median(e)), 1)} if len(e) else {}
+
+    return {"all": stats(err), "fixed_object": stats(err[fixed]), "blocks": stats(err[~fixed])}
+
+
+def load_split(data: Path, files: list[str], embeddings: tuple[str, ...], n: int) -> tuple[EpisodeDataset, np.ndarray]:
+    ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings), files=files)
+    return ds, np.random.default_rng(0).permutation(len(ds))[:n]
+
+
+def blind_mlps(train: list[dict], sbert: str, milestones: list[int], seed: int = 0) -> dict[int, torch.nn.Module]:
+    """The blind MLP (batch 64, AdamW 1e-3, L1), copied when it has seen each number of samples."""
+    x = torch.stack([torch.cat([s[f"text_{sbert}"].flatten(), s["curr_gripper"][0, :10]]) for s in train])
+    y = torch.stack([s["trajectory"][:, :3].flatten() for s in train]) * 10  # decimetres: O(1) targets
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
+                              torch.nn.Linear(256, y.shape[1]))
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    g, seen, out = torch.Generator().manual_seed(seed), 0, {}
+    for target in sorted(milestones):
+        while seen < target:
+            i = torch.randint(0, len(x), (64,), generator=g)
+            loss = (net(x[i]) - y[i]).abs().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            seen += 64
+        out[target] = copy.deepcopy(net).eval()
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
+    ap.add_argument("--policy", type=Path, nargs="*", default=[], help="Trained policy folders (RUN/final).")
+    ap.add_argument("--samples", type=int, default=512, help="Samples per split (train, held-out).")
+    ap.add_argument("--mlp-train-samples", type=int, default=4000, help="Distinct training samples the blind MLP fits (the policies train on all of them).")
+    ap.add_argument("--mlp-samples", default="20000,80000,320000,1280000",
+                    help="Report the blind MLP after it has seen each of these numbers of training samples.")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    meta = json.loads((args.data / "meta.json").read_text())
+    sbert = next((e for e in meta["embeddings"] if e.startswith("sbert")), None)
+    if sbert is None:
+        raise SystemExit(f"{args.data}: has no S-BERT embedding (preprocess with --text-encoders sbert)")
+    train_files, val_files = split_files(meta["files"], 0.1)
+    policies = []
+    for p in args.policy:
+        run = p.parent
+        text = json.loads((run / "train_config.json").read_text())["text_embedding"]
+        policies.append((p, DiffuserActor.from_pretrained(p).eval(), text))
+    embeddings = tuple(sorted({sbert} | {t for _, _, t in policies}))
+    ds_fit, idx_fit = load_split(args.data, train_files, (sbert,), args.mlp_train_samples)
+    fit = [ds_fit[int(i)] for i in idx_fit]
+    t0 = time.perf_counter()
+    mlps = blind_mlps(fit, sbert, [int(v) for v in args.mlp_samples.split(",")])
+    report = {"benchmark": "desk_offline_errors", "data": str(args.data), "threads": args.threads,
+              "metric": "distance of the sampled trajectory's last pose to the next keypose",
+              "blind_mlp_train_seconds": round(time.perf_counter() - t0, 1), "splits": {}}
+    for split, files in (("train", train_files), ("held_out", val_files)):
+        ds, idx = load_split(args.data, files, embeddings, args.samples)
+        rows: dict[str, list] = {"stay_still": [], **{f"blind_mlp@{n}": [] for n in mlps}, **{str(p): [] for p, _, _ in policies}}
+        fixed = []
+        for c in range(0, len(idx), 32):
+            b = _collate(ds, idx[c : c + 32])
+            goal = b["trajectory"][:, -1, :3]
+            fixed += [t in FIXED_OBJECT_TASKS for t in b["task"]]
+            rows["stay_still"].append(goal.norm(dim=-1))
+            with torch.no_grad():
+                x = torch.cat([b[f"text_{sbert}"].flatten(1), b["curr_gripper"][:, 0, :10]], -1)
+                for n, mlp in mlps.items():
+                    rows[f"blind_mlp@{n}"].append((mlp(x).view(len(goal), -1, 3)[:, -1] / 10 - goal).norm(dim=-1))
+            for p, m, text in policies:
+                inp = m.prepare_inputs(b["pcd"], b["curr_gripper"], b[f"text_{text}"], b.get(f"text_{text}_mask"),
+                                       b.get("rgb"), None, b[f"text_{sbert}"] if m.cfg.sbert_dim else None)
+                pred = m.sample(inp, torch.Generator().manual_seed(c))
+                rows[str(p)].append((pred["xyz"][:, -1] - goal).norm(dim=-1))
+        fixed_arr = np.array(fixed)
+        report["splits"][split] = {k: summary(torch.cat(v).numpy() * 1000, fixed_arr) for k, v in rows.items()}
+    for p, _, _ in policies:
+        state_dir = p.parent / "checkpoints"
+        latest = state_dir / "latest"
+        if latest.exists():
+            state = json.loads((state_dir / latest.read_text().strip() / "trainer_state.json").read_text())
+            batch = json.loads((p.parent / "train_config.json").read_text())["train"]["batch_size"]
+            report.setdefault("samples_seen", {})[str(p)] = state["step"] * batch
+    emit(report, args.out)
+
+
+if __name__ == "__main__":
+    main()
