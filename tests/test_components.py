@@ -178,6 +178,20 @@ def test_sbert_changes_the_language_tokens():
             m.encoder.language(text, None, None)
 
 
+def test_loading_sbert_draws_no_progress_bar_of_its_own(capfd):
+    """transformers draws a "Loading weights" bar, which broke into the demo's output (session 6)."""
+    from transformers.utils import logging as hf_logging
+
+    from el3dd_core.encoders.text import load_sbert
+
+    capfd.readouterr()
+    enc = load_sbert("minilm")
+    assert enc.dim == 384
+    out, err = capfd.readouterr()
+    assert "Loading weights" not in out + err
+    assert hf_logging.is_progress_bar_enabled()  # the global setting is given back
+
+
 # ----------------------------------------------------------------------------- VAE
 @pytest.fixture(scope="module")
 def tiny_vae(desk_h5, tmp_path_factory):
