@@ -70,10 +70,16 @@ def blind_mlps(train: list[dict], sbert: str, milestones: list[int], seed: int =
     return out
 
 
+def _run_of(policy: Path) -> Path:
+    """The training run a policy folder belongs to: RUN for RUN/final, RUN for RUN/checkpoints/step_N."""
+    return policy.parent if (policy.parent / "train_config.json").exists() else policy.parent.parent
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
-    ap.add_argument("--policy", type=Path, nargs="*", default=[], help="Trained policy folders (RUN/final).")
+    ap.add_argument("--policy", type=Path, nargs="*", default=[],
+                    help="Trained policy folders (RUN/final, or RUN/checkpoints/step_N for a learning curve).")
     ap.add_argument("--samples", type=int, default=512, help="Samples per split (train, held-out).")
     ap.add_argument("--mlp-train-samples", type=int, default=4000, help="Distinct training samples the blind MLP fits (the policies train on all of them).")
     ap.add_argument("--mlp-samples", default="20000,80000,320000,1280000",
@@ -89,7 +95,7 @@ def main() -> None:
     train_files, val_files = split_files(meta["files"], 0.1)
     policies = []
     for p in args.policy:
-        run = p.parent
+        run = _run_of(p)
         text = json.loads((run / "train_config.json").read_text())["text_embedding"]
         policies.append((p, DiffuserActor.from_pretrained(p).eval(), text))
     embeddings = tuple(sorted({sbert} | {t for _, _, t in policies}))
@@ -121,12 +127,14 @@ def main() -> None:
         fixed_arr = np.array(fixed)
         report["splits"][split] = {k: summary(torch.cat(v).numpy() * 1000, fixed_arr) for k, v in rows.items()}
     for p, _, _ in policies:
-        state_dir = p.parent / "checkpoints"
-        latest = state_dir / "latest"
-        if latest.exists():
-            state = json.loads((state_dir / latest.read_text().strip() / "trainer_state.json").read_text())
-            batch = json.loads((p.parent / "train_config.json").read_text())["train"]["batch_size"]
-            report.setdefault("samples_seen", {})[str(p)] = state["step"] * batch
+        run = _run_of(p)
+        state_file = p / "trainer_state.json"  # present in a checkpoint folder
+        latest = run / "checkpoints" / "latest"
+        if not state_file.exists() and latest.exists():  # RUN/final: the weights of the latest checkpoint
+            state_file = run / "checkpoints" / latest.read_text().strip() / "trainer_state.json"
+        if state_file.exists():
+            batch = json.loads((run / "train_config.json").read_text())["train"]["batch_size"]
+            report.setdefault("samples_seen", {})[str(p)] = json.loads(state_file.read_text())["step"] * batch
     emit(report, args.out)
 
 

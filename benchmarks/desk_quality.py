@@ -37,6 +37,9 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=60.0, help="Training budget of each policy.")
     ap.add_argument("--chains", type=int, default=100)
     ap.add_argument("--bound-chains", type=int, default=None, help="Chains for the expert/random bounds (default: --chains).")
+    ap.add_argument("--ema", type=float, default=0.999,
+                    help="EMA decay of the weights; the EMA weights (RUN/final_ema) are evaluated. 0: the last weights "
+                         "(session 6's run, before this option).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
@@ -51,18 +54,21 @@ def main() -> None:
             resume = ["--resume"] if (w / name / "train_config.json").exists() else []
             train.append(el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
                                   "--steps", "1000000", "--max-minutes", str(args.minutes), "--val-every", "1000",
-                                  "--checkpoint-every", "500"] + extra + resume)
+                                  "--checkpoint-every", "500", "--ema", str(args.ema)] + extra + resume)
     _run_all(train, env)
     trained = time.time()
     for name in ("el3dd", "baseline"):  # one after the other, two workers each
-        _run_all([el3dd + ["evaluate", str(w / name), "--chains", str(args.chains), "--workers", "2",
+        policy = w / name / ("final_ema" if args.ema else "final")
+        if not policy.exists():
+            raise SystemExit(f"{policy}: missing; {w / name} was trained with another --ema (use a fresh --work)")
+        _run_all([el3dd + ["evaluate", str(policy), "--chains", str(args.chains), "--workers", "2",
                            "--out", str(w / f"eval-{name}")]], dict(os.environ))
     bounds = args.bound_chains or args.chains
     for ref in ("expert", "random"):  # the bounds, one after the other, two workers each
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
-              "threads_each": 1, "chains": args.chains, "bound_chains": bounds,
+              "threads_each": 1, "ema_decay": args.ema, "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]

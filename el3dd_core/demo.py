@@ -30,7 +30,11 @@ class DemoConfig:
     """minutes: the whole budget. workers: simulator processes for collect and evaluate.
     chains: evaluation chains (CALVIN's generator). step_budget: env steps per subtask.
     episodes / train_minutes / vae_steps / chain_length: derived from the budget when None
-    (set them to shrink the demo, as the end-to-end test does)."""
+    (set them to shrink the demo, as the end-to-end test does).
+    ema_decay: the policy evaluated is the exponential moving average of its weights (``final_ema``);
+    0 evaluates the last weights. Why: at batch 8 the last weights are a noisy point of the
+    optimisation (the keypose error of a 60-minute desk policy jumped between 77 and 110 mm from
+    one checkpoint to the next), and their average solved twice as many first subtasks (session 6)."""
 
     minutes: float = 30.0
     workers: int = 2
@@ -41,12 +45,15 @@ class DemoConfig:
     train_minutes: float | None = None
     vae_steps: int = 4000
     chain_length: int = 5
+    ema_decay: float = 0.999
 
     def __post_init__(self):
         if self.minutes <= 0:
             raise ValueError(f"--minutes must be positive, got {self.minutes}")
         if self.workers < 1 or self.chains < 1:
             raise ValueError("workers and chains must be >= 1")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.episodes is None:  # see the module docstring
             self.episodes = max(2, int(self.minutes * 0.27 * self.workers))
         if self.train_minutes is None:  # half of it on the policy
@@ -123,7 +130,8 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     run = out / "policy"
     if not (run / "final" / "model.safetensors").exists():
         tcfg = TrainConfig(steps=1_000_000, batch_size=8, val_every=500, checkpoint_every=500, seed=cfg.seed,
-                           components=("sbert",), vae=str(vae_dir), max_minutes=cfg.train_minutes)
+                           components=("sbert",), vae=str(vae_dir), max_minutes=cfg.train_minutes,
+                           ema_decay=cfg.ema_decay)
         tick = stage("train-ldm", None)
         r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(), policy_config=preset("desk-cpu"),
                   on_step=lambda step, log: tick(1, loss=log["loss"]))
@@ -131,7 +139,11 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     note(f"train-ldm: EL3DD (latent diffusion + sbert), desk-cpu, {summary.get('train_steps', '?')} steps")
 
     # 5. evaluation on CALVIN-protocol chains with held-out instructions
-    ecfg = EvalConfig(policy=str(run / "final"), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,))
+    policy = run / "final_ema" if cfg.ema_decay and (run / "final_ema").exists() else run / "final"
+    if cfg.ema_decay and policy.name == "final":  # a demo folder trained before the EMA was on
+        note(f"evaluate: {run} has no EMA weights (trained without them); evaluating its last weights")
+    summary["policy"] = str(policy)
+    ecfg = EvalConfig(policy=str(policy), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,))
     tick = stage("evaluate", cfg.chains)
     res = evaluate(ecfg, out / "eval", workers=cfg.workers, on_chain=lambda r, extra: tick(1, avg_len=r["success"]))
     summary["results"] = {k: res[k] for k in ("chains", "success_rates", "avg_len", "errors")}

@@ -22,6 +22,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     assert stages == ["collect", "preprocess", "train-vae", "train-ldm", "evaluate", "visualize"]
     assert any("packaged all-MiniLM-L6-v2" in n or "the paper's" in n for n in notes)
     assert (tmp_path / "demo" / "chain_0000.rrd").exists() and s["results"]["chains"] == 2
+    assert s["policy"] == str(tmp_path / "demo" / "policy" / "final_ema")  # the EMA weights are evaluated
     results = json.loads((tmp_path / "demo" / "eval" / "results.json").read_text())
     stages.clear()
     again = run_demo(tmp_path / "demo", cfg, stage, notes.append)  # everything is done: nothing is redone
@@ -34,6 +35,8 @@ def test_demo_config_derives_the_budget():
     assert cfg.episodes == 16 and cfg.train_minutes == 15
     with pytest.raises(ValueError, match="positive"):
         DemoConfig(minutes=0)
+    with pytest.raises(ValueError, match="ema_decay"):
+        DemoConfig(ema_decay=1.0)
 
 
 def test_cli_refuses_a_bad_budget(tmp_path):
