@@ -31,7 +31,7 @@ import torch
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
 from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.train_policy import _collate, split_files
-from report import emit
+from report import emit, run_of
 
 FIXED_OBJECT_TASKS = {"open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_led",
                       "turn_off_led", "turn_on_lightbulb", "turn_off_lightbulb"}
@@ -70,18 +70,14 @@ def blind_mlps(train: list[dict], sbert: str, milestones: list[int], seed: int =
     return out
 
 
-def _run_of(policy: Path) -> Path:
-    """The training run a policy folder belongs to: RUN for RUN/final, RUN for RUN/checkpoints/step_N."""
-    return policy.parent if (policy.parent / "train_config.json").exists() else policy.parent.parent
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
     ap.add_argument("--policy", type=Path, nargs="*", default=[],
                     help="Trained policy folders (RUN/final, or RUN/checkpoints/step_N for a learning curve).")
     ap.add_argument("--samples", type=int, default=512, help="Samples per split (train, held-out).")
-    ap.add_argument("--mlp-train-samples", type=int, default=4000, help="Distinct training samples the blind MLP fits (the policies train on all of them).")
+    ap.add_argument("--mlp-train-samples", type=int, default=4000,
+                    help="Distinct training samples the blind MLP fits (the policies train on all of them).")
     ap.add_argument("--mlp-samples", default="20000,80000,320000,1280000",
                     help="Report the blind MLP after it has seen each of these numbers of training samples.")
     ap.add_argument("--threads", type=int, default=2)
@@ -95,7 +91,7 @@ def main() -> None:
     train_files, val_files = split_files(meta["files"], 0.1)
     policies = []
     for p in args.policy:
-        run = _run_of(p)
+        run = run_of(p)
         text = json.loads((run / "train_config.json").read_text())["text_embedding"]
         policies.append((p, DiffuserActor.from_pretrained(p).eval(), text))
     embeddings = tuple(sorted({sbert} | {t for _, _, t in policies}))
@@ -127,7 +123,7 @@ def main() -> None:
         fixed_arr = np.array(fixed)
         report["splits"][split] = {k: summary(torch.cat(v).numpy() * 1000, fixed_arr) for k, v in rows.items()}
     for p, _, _ in policies:
-        run = _run_of(p)
+        run = run_of(p)
         state_file = p / "trainer_state.json"  # present in a checkpoint folder
         latest = run / "checkpoints" / "latest"
         if not state_file.exists() and latest.exists():  # RUN/final: the weights of the latest checkpoint

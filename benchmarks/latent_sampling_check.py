@@ -23,7 +23,7 @@ import torch
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
 from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.train_policy import _collate, split_files
-from report import emit
+from report import emit, run_of
 
 
 def main() -> None:
@@ -38,7 +38,7 @@ def main() -> None:
     m = DiffuserActor.from_pretrained(args.policy).eval()
     if m.vae is None:
         raise SystemExit(f"{args.policy}: not a latent policy")
-    run = args.policy.parent if (args.policy.parent / "train_config.json").exists() else args.policy.parent.parent
+    run = run_of(args.policy)
     text = json.loads((run / "train_config.json").read_text())["text_embedding"]
     meta = json.loads((args.data / "meta.json").read_text())
     sbert = next((n for n in meta["embeddings"] if n.startswith("sbert")), None) if m.cfg.sbert_dim else None
