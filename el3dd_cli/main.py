@@ -150,7 +150,10 @@ def train_ldm(
     preset_name: str = typer.Option("desk-cpu", "--preset", help="Policy size preset: desk-cpu or 3dda-calvin."),
     steps: int = typer.Option(1000, "--steps"),
     batch_size: int = typer.Option(8, "--batch-size", help="Global batch (split over torchrun processes)."),
-    lr: float = typer.Option(3e-4, "--lr"),
+    lr: float = typer.Option(3e-4, "--lr", help="Peak learning rate (AdamW)."),
+    lr_schedule: str = typer.Option("constant", "--lr-schedule",
+                                    help="constant (3DDA) or cosine (to 0 at --steps; pick --steps that fit --max-minutes)."),
+    warmup_steps: int = typer.Option(0, "--warmup-steps", help="Linear warmup of the learning rate over this many steps."),
     ema: float = typer.Option(0.0, "--ema", help="EMA decay of the weights; 0 disables."),
     checkpoint_every: int = typer.Option(250, "--checkpoint-every"),
     val_every: int = typer.Option(250, "--val-every"),
@@ -186,7 +189,8 @@ def train_ldm(
     if "lseg" in comps and backbone_weights is None:
         fail("--components lseg needs --backbone-weights: the LSeg checkpoint (demo_e200.ckpt) or 'random'")
     try:
-        cfg = TrainConfig(preset=preset_name, steps=steps, batch_size=batch_size, lr=lr, ema_decay=ema,
+        cfg = TrainConfig(preset=preset_name, steps=steps, batch_size=batch_size, lr=lr, lr_schedule=lr_schedule,
+                          warmup_steps=warmup_steps, ema_decay=ema,
                           checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding,
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
                           feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,

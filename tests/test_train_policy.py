@@ -8,7 +8,7 @@ import torch
 from safetensors.torch import load_file
 
 from el3dd_core.policy.configuration import PolicyConfig
-from el3dd_core.training.train_policy import TrainConfig, split_files, train
+from el3dd_core.training.train_policy import TrainConfig, learning_rate, split_files, train
 
 TINY = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_tokens=1,
             num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=1,
@@ -89,7 +89,9 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
                                           (["--components", "lseg"], "needs --backbone-weights"),
                                           (["--observations", "all"], "observations must be"),
                                           (["--proprio", "full"], "proprio must be"),
-                                          (["--augment", "flip"], "augment must be")])
+                                          (["--augment", "flip"], "augment must be"),
+                                          (["--lr-schedule", "step"], "lr_schedule must be"),
+                                          (["--warmup-steps", "1000", "--steps", "10"], "warmup_steps must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
                        capture_output=True, text=True)
@@ -192,3 +194,35 @@ def test_resume_refuses_another_policy_config(h5data, tmp_path):
     cfg_path.write_text(json.dumps(saved))
     with pytest.raises(ValueError, match="inference_steps: 4 != 5"):
         train(h5data, tmp_path / "r", _cfg(steps=4), resume=True, policy_config=PolicyConfig(**TINY))
+
+
+def test_learning_rate_schedules():
+    const = TrainConfig(steps=100, lr=1e-3, warmup_steps=10)
+    assert learning_rate(const, 0) == pytest.approx(1e-4) and learning_rate(const, 9) == 1e-3 == learning_rate(const, 99)
+    cos = TrainConfig(steps=100, lr=1e-3, lr_schedule="cosine", warmup_steps=10)
+    rates = [learning_rate(cos, k) for k in range(100)]
+    assert rates[9] == pytest.approx(1e-3) and rates[55] == pytest.approx(5e-4)
+    assert all(a >= b for a, b in zip(rates[9:], rates[10:])) and rates[-1] < 1e-6
+    assert learning_rate(TrainConfig(steps=5, lr=2e-4), 3) == 2e-4  # the reference: constant, no warmup
+    with pytest.raises(ValueError, match="lr must be > 0"):
+        TrainConfig(lr=0)
+
+
+def test_cosine_run_resumes_on_its_curve_and_logs_the_rate(h5data, tmp_path):
+    cfg = _cfg(lr_schedule="cosine", warmup_steps=2, val_every=0, checkpoint_every=0)
+    rates = []
+    train(h5data, tmp_path / "full", cfg, policy_config=PolicyConfig(**TINY), on_step=lambda step, log: rates.append(log["lr"]))
+    assert rates == [learning_rate(cfg, k) for k in range(4)]
+    assert rates[0] == pytest.approx(cfg.lr / 2) and rates[1] == rates[2] == cfg.lr > rates[3]
+
+    def interrupt(step, log):
+        if step == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(h5data, tmp_path / "part", cfg, policy_config=PolicyConfig(**TINY), on_step=interrupt)
+    train(h5data, tmp_path / "part", cfg, resume=True, policy_config=PolicyConfig(**TINY))
+    a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k

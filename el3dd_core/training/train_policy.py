@@ -10,6 +10,7 @@ processes give the weights of one process with the same global batch.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -30,7 +31,12 @@ from el3dd_core.training.checkpoint import load_optimizer, resume_point, save_ch
 
 @dataclass
 class TrainConfig:
-    """lr/weight_decay: AdamW with a constant learning rate, as the reference.
+    """lr/weight_decay: AdamW's peak learning rate and weight decay.
+    lr_schedule: "constant" (3DDA's reference) or "cosine": from ``lr`` down to 0 at step ``steps``.
+        Both start with a linear warmup over ``warmup_steps``. The rate is a function of the step
+        alone, so a resumed run continues on the same curve. With ``max_minutes`` the cosine still
+        runs over ``steps``: choose ``steps`` that fit the budget, or the run stops before the rate has
+        decayed.
     ema_decay: 0 disables the exponential moving average of the weights.
     val_every / checkpoint_every: in steps; 0 disables.
     text_embedding: an embedding name of the dataset (``meta.json["embeddings"]``); None = the first
@@ -51,6 +57,8 @@ class TrainConfig:
     steps: int = 1000
     batch_size: int = 8
     lr: float = 3e-4
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
     weight_decay: float = 5e-3
     ema_decay: float = 0.0
     checkpoint_every: int = 250
@@ -70,6 +78,12 @@ class TrainConfig:
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if not 0 <= self.warmup_steps < self.steps:
+            raise ValueError(f"warmup_steps must be in [0, steps), got {self.warmup_steps} with steps {self.steps}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError("ema_decay must be in [0, 1)")
         if not 0 <= self.val_fraction < 1:
@@ -83,6 +97,15 @@ class TrainConfig:
         bad = [c for c in self.components if c not in ("sbert", "lseg")]
         if bad:
             raise ValueError(f"unknown component(s) {', '.join(bad)}; choose from lseg, sbert (or none)")
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """The learning rate of the update that step ``step`` (0-based) makes."""
+    warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
+    if cfg.lr_schedule == "constant":
+        return cfg.lr * warm
+    progress = min(1.0, max(0.0, (step - cfg.warmup_steps) / (cfg.steps - cfg.warmup_steps)))
+    return cfg.lr * warm * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def _camera_shapes(h5_path: Path, cameras) -> dict:
@@ -268,6 +291,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             out = net(batch, text_key, (t[sl], e_pos[sl], e_rot[sl]), sbert_key)
             opt.zero_grad(set_to_none=True)
             out["loss"].backward()
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(cfg, step)
             opt.step()
             if ema is not None:
                 with torch.no_grad():
@@ -276,6 +301,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
                             ema[n].mul_(cfg.ema_decay).add_(p.detach(), alpha=1 - cfg.ema_decay)
             step += 1
             log = {k: round(float(v.detach()), 5) for k, v in out.items()}
+            log["lr"] = learning_rate(cfg, step - 1)
             if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps) and rank == 0:
                 log.update(validate(model, val_ds, text_key, cfg.val_samples, cfg.seed, sbert_key))
                 history.append({"step": step, **log})
