@@ -40,6 +40,15 @@ def main() -> None:
     ap.add_argument("--ema", type=float, default=0.999,
                     help="EMA decay of the weights; the EMA weights (RUN/final_ema) are evaluated. 0: the last weights "
                          "(session 6's run, before this option).")
+    ap.add_argument("--steps", type=int, default=1_000_000,
+                    help="Step count of each policy (the clock stops it first unless it fits --minutes); the horizon "
+                         "of a cosine schedule.")
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
+    ap.add_argument("--warmup-steps", type=int, default=0)
+    ap.add_argument("--candidates", type=int, default=1,
+                    help="Plans sampled per planning step, the medoid executed (el3dd evaluate --candidates); the "
+                         "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
@@ -53,27 +62,33 @@ def main() -> None:
         if not (w / name / "final" / "model.safetensors").exists():
             resume = ["--resume"] if (w / name / "train_config.json").exists() else []
             train.append(el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
-                                  "--steps", "1000000", "--max-minutes", str(args.minutes), "--val-every", "1000",
-                                  "--checkpoint-every", "500", "--ema", str(args.ema)] + extra + resume)
+                                  "--steps", str(args.steps), "--max-minutes", str(args.minutes), "--val-every", "1000",
+                                  "--checkpoint-every", "500", "--ema", str(args.ema), "--lr", str(args.lr),
+                                  "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps)]
+                                 + extra + resume)
     _run_all(train, env)
     trained = time.time()
+    suffix = f"-k{args.candidates}" if args.candidates > 1 else ""
     for name in ("el3dd", "baseline"):  # one after the other, two workers each
         policy = w / name / ("final_ema" if args.ema else "final")
         if not policy.exists():
             raise SystemExit(f"{policy}: missing; {w / name} was trained with another --ema (use a fresh --work)")
         _run_all([el3dd + ["evaluate", str(policy), "--chains", str(args.chains), "--workers", "2",
-                           "--out", str(w / f"eval-{name}")]], dict(os.environ))
+                           "--candidates", str(args.candidates), "--out", str(w / f"eval-{name}{suffix}")]],
+                 dict(os.environ))
     bounds = args.bound_chains or args.chains
     for ref in ("expert", "random"):  # the bounds, one after the other, two workers each
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
-              "threads_each": 1, "ema_decay": args.ema, "chains": args.chains, "bound_chains": bounds,
+              "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "lr": args.lr,
+              "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
+              "candidates": args.candidates, "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]
     for name in ("el3dd", "baseline", "expert", "random"):
-        r = json.loads((w / f"eval-{name}" / "results.json").read_text())
+        r = json.loads((w / f"eval-{name}{suffix if name in ('el3dd', 'baseline') else ''}" / "results.json").read_text())
         row = {"success_rates": [round(x, 3) for x in r["success_rates"]], "avg_len": round(r["avg_len"], 3),
                "chains": r["chains"], "errors": r["errors"]}
         hist = w / name / "checkpoints" / "latest"

@@ -62,6 +62,8 @@ def evaluate(
     step_budget: int = typer.Option(360, "--step-budget", help="Env steps per subtask (CALVIN: 360; 3DDA's code: 1140)."),
     replan_every: int = typer.Option(None, "--replan-every", help="Execute K poses of a plan before re-planning (default: all)."),
     inference_steps: int = typer.Option(None, "--inference-steps", help="Denoising steps (default: the policy's)."),
+    candidates: int = typer.Option(1, "--candidates",
+                                   help="Plans sampled per planning step (one batch); the medoid is executed (default 1: 3DDA)."),
     inference: str = typer.Option("eager", "--inference",
                                   help="eager, or compiled (torch.compile the denoiser: ~30 s per worker, then 1.25-1.4x faster steps)."),
     seed: int = typer.Option(0, "--seed"),
@@ -80,7 +82,8 @@ def evaluate(
         fail(f"--workers must be >= 1, got {workers}")
     try:
         cfg = EvalConfig(policy=policy, env=env, calvin_config=calvin_config, chains=chains, step_budget=step_budget,
-                         replan_every=replan_every, inference_steps=inference_steps, inference=inference, seed=seed,
+                         replan_every=replan_every, inference_steps=inference_steps, candidates=candidates,
+                         inference=inference, seed=seed,
                          shard=_parse_shard(shard), record=_parse_record(record))
         check_agent(cfg)
     except (ValueError, EnvError, AgentError) as e:

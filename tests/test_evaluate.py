@@ -150,6 +150,24 @@ def test_policy_evaluation_and_recording(tiny_policy, tmp_path):
         assert h["plans"].shape[1:] == (19, 4) and h["plan_frames"][0] == 0
 
 
+def test_candidates_are_pinned_and_plan_the_medoid(tiny_policy, tmp_path):
+    one = EvalConfig(policy=str(tiny_policy), chains=1, step_budget=4, inference_steps=2)
+    assert "candidates" not in one.pinned()  # folders evaluated before the option still resume
+    four = EvalConfig(policy=str(tiny_policy), chains=1, step_budget=4, inference_steps=2, candidates=4)
+    assert four.pinned()["candidates"] == 4
+    evaluate(one, tmp_path / "e")
+    with pytest.raises(ResultsError, match="candidates"):
+        evaluate(four, tmp_path / "e")
+    s = evaluate(four, tmp_path / "e4")
+    assert s["chains"] == 1 and s["errors"] == 0
+    env = DeskEvalEnv()
+    agent = PolicyAgent(tiny_policy, env.cameras, inference_steps=2, candidates=3)
+    state, chain = evaluation_chains(1)[0]
+    r = run_chain(env, agent, 0, state, chain, EVAL_INSTRUCTIONS, 3)
+    env.close()
+    assert r["error"] is None and agent.plans == 1 and agent.last_plan.shape == (19, 4)
+
+
 def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(tiny_policy / "final", bad)
@@ -172,6 +190,7 @@ def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     (["random", "--chains", "0"], "chains must be"),
     (["random", "--shard", "2/2"], "shard must be"),
     (["random", "--inference", "fast"], "inference must be"),
+    (["random", "--candidates", "0"], "candidates must be"),
     (["random", "--shard", "x"], "--shard must look like"),
 ])
 def test_cli_bad_input(tmp_path, args, problem):

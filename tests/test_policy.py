@@ -201,3 +201,29 @@ def test_last_branch_layer_computing_only_trajectory_tokens_is_exact(monkeypatch
     full = _predict(m, _batch())
     for k in fast:
         torch.testing.assert_close(fast[k], full[k], atol=1e-6, rtol=1e-6)
+
+
+def test_candidates_return_the_medoid_of_the_samples_of_each_observation():
+    from el3dd_core.policy.modeling import _repeat_batch
+
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(inference_steps=5)).eval()
+    batch = _batch(b=2)
+    inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
+    k = 5
+    every = m.sample(_repeat_batch(inp, k), torch.Generator().manual_seed(7))  # the K draws, observation-major
+    trace: dict = {}
+    best = m.sample(inp, torch.Generator().manual_seed(7), trace=trace, candidates=k)
+    assert best["xyz"].shape == (2, 19, 3) and len(trace["steps"][-1][0]) == 2
+    picks = []
+    for obs in range(2):
+        xyz = every["xyz"][obs * k:(obs + 1) * k]
+        cost = torch.stack([(xyz - x).norm(dim=-1).mean(-1).sum() for x in xyz])
+        chosen = obs * k + int(cost.argmin())
+        picks.append(int(cost.argmin()))
+        for key in best:
+            torch.testing.assert_close(best[key][obs], every[key][chosen])
+        torch.testing.assert_close(trace["steps"][-1][0][obs], best["xyz"][obs])  # the trace shows the executed plan
+    assert not torch.equal(every["xyz"][0], every["xyz"][1]) and picks != [0, 0]  # not just the first draw
+    with pytest.raises(ValueError, match="candidates must be >= 1"):
+        m.sample(inp, candidates=0)

@@ -29,9 +29,12 @@ class PolicyAgent:
     """A checkpoint written by ``el3dd train-ldm`` (its ``final``/``final_ema`` folder or the run)."""
 
     def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
-                 inference_steps: int | None = None, inference: str = "eager"):
+                 inference_steps: int | None = None, inference: str = "eager", candidates: int = 1):
         from el3dd_core.policy.inference import Policy
 
+        if candidates < 1:
+            raise AgentError(f"--candidates must be >= 1, got {candidates}")
+        self.candidates = candidates
         self.path = resolve_policy_path(path)
         self.policy = Policy.from_pretrained(self.path, inference=inference)
         missing = [c for c in self.policy.cameras if c not in env_cameras]
@@ -67,7 +70,8 @@ class PolicyAgent:
             obs = observe(self.policy.cameras)
             if self.plans == 0:
                 self._check_images(obs)
-            out = self.policy.predict(obs, self.instruction, self.generator, self.inference_steps)
+            out = self.policy.predict(obs, self.instruction, self.generator, self.inference_steps,
+                                      candidates=self.candidates)
             self.plans += 1
             self.last_plan = np.concatenate([out["xyz"], out["gripper"][:, None]], axis=1)
             self.plan = [(out["xyz"][i], out["euler"][i], (float(out["gripper"][i]),))
@@ -142,7 +146,7 @@ def resolve_policy_path(path: str | Path) -> Path:
 
 
 def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,
-               inference: str = "eager"):
+               inference: str = "eager", candidates: int = 1):
     """``spec``: expert | random | zero | a policy folder."""
     if spec == "expert":
         return ExpertAgent(env)
@@ -150,4 +154,4 @@ def make_agent(spec: str, env, replan_every: int | None = None, inference_steps:
         return RandomAgent()
     if spec == "zero":
         return ZeroAgent()
-    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference)
+    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference, candidates)

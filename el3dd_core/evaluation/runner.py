@@ -29,6 +29,7 @@ class EvalConfig:
     step_budget: env steps per subtask (CALVIN: 360; the 3DDA reference code allowed 1140).
     replan_every: steps of a predicted plan executed before planning again (None: the whole plan).
     inference_steps: denoising steps at inference (None: the policy's own).
+    candidates: plans sampled per planning step; the medoid is executed (1: one sample, as 3DDA).
     inference: "eager" or "compiled" (``torch.compile`` of the denoiser: ~30 s to compile per
         worker, then faster steps; results match eager to rounding).
     shard: (i, n): this process evaluates chains i, i+n, i+2n, ...
@@ -42,6 +43,7 @@ class EvalConfig:
     step_budget: int = 360
     replan_every: int | None = None
     inference_steps: int | None = None
+    candidates: int = 1
     inference: str = "eager"
     seed: int = 0
     shard: tuple[int, int] = (0, 1)
@@ -54,6 +56,8 @@ class EvalConfig:
             raise EnvError(f"unknown env {self.env!r}; choose from {', '.join(ENV_NAMES)}")
         if not 1 <= self.chains <= 1000:
             raise ValueError(f"chains must be in 1..1000 (CALVIN's protocol), got {self.chains}")
+        if self.candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {self.candidates}")
         if self.step_budget < 1:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
         from el3dd_core.policy.inference import INFERENCE_MODES
@@ -75,6 +79,8 @@ class EvalConfig:
         d.pop("shard")
         if self.inference == "eager":  # the default is left out: folders from before the option still resume
             d.pop("inference")
+        if self.candidates == 1:
+            d.pop("candidates")
         d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
         return d
 
@@ -119,7 +125,8 @@ def _init_worker(cfg: EvalConfig, threads: int) -> None:
 
     torch.set_num_threads(threads)
     env = make_env(cfg.env, cfg.calvin_config)
-    _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference),
+    _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference,
+                                                                   cfg.candidates),
                    instructions=dict(EVAL_INSTRUCTIONS))
 
 

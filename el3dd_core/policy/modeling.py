@@ -132,14 +132,33 @@ class DiffuserActor(nn.Module):
     # ------------------------------------------------------------ inference
     @torch.inference_mode()
     def sample(self, inputs: dict, generator: torch.Generator | None = None, steps: int | None = None,
-               trace: dict | None = None) -> dict:
+               trace: dict | None = None, candidates: int = 1) -> dict:
         """Denoise from Gaussian noise; returns relative xyz (metres), 6D rotation, open probability.
 
         The scene encoder and everything fixed across steps (scene rotary terms, proprio, FPS) run
         once; each step runs the denoiser only. ``trace`` (a dict) receives what a viewer shows:
         ``fps_xyz`` (the scene tokens farthest point sampling kept, relative metres) and
         ``steps``, the relative xyz and open probability after every denoising step.
+
+        ``candidates`` K > 1 draws K trajectories per observation (one batch) and returns the medoid:
+        the one with the smallest summed distance to the others. Why: for a deterministic expert the
+        spread of a small policy's samples is its own uncertainty, not the data's (45 mm around
+        their mean for a desk policy whose error is 79 mm); the medoid drops the outliers and is
+        still one sampled trajectory, not an average of different ones (docs/policy.md).
         """
+        if candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {candidates}")
+        if candidates > 1:
+            b = inputs["pcd"].shape[0]
+            raw = {} if trace is not None else None
+            out = self.sample(_repeat_batch(inputs, candidates), generator, steps, raw)
+            xyz = out["xyz"].view(b, candidates, *out["xyz"].shape[1:])
+            spread = (xyz[:, :, None] - xyz[:, None]).norm(dim=-1).mean(-1).sum(-1)  # (b, K): summed mean distance
+            pick = torch.arange(b) * candidates + spread.argmin(1)
+            if trace is not None:
+                trace["steps"] = [(x[pick], o[pick]) for x, o in raw["steps"]]
+                trace["fps_xyz"] = raw["fps_xyz"][pick]
+            return {k: v[pick] for k, v in out.items()}
         ctx, lang, mask = self.encode(inputs)
         if self.vae is not None:
             return self._sample_latent(ctx, lang, mask, inputs["pcd"].shape[0], generator, steps, trace)
@@ -228,3 +247,14 @@ class DiffuserActor(nn.Module):
                                   f"unexpected {unexpected[:3]}, wrong shapes {wrong[:3]})")
         model.load_state_dict(state, strict=True)
         return model.eval()
+
+
+def _repeat_batch(x, k: int):
+    """Every tensor of a (nested) input structure repeated ``k`` times along the batch, each in place."""
+    if isinstance(x, torch.Tensor):
+        return x.repeat_interleave(k, dim=0)
+    if isinstance(x, dict):
+        return {n: _repeat_batch(v, k) for n, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_repeat_batch(v, k) for v in x)
+    return x
