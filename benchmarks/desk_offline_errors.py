@@ -11,6 +11,11 @@ target is a fixed part of the desk) and the rest (blocks). Two references:
   training episodes, reported after it has seen 20k, 80k, 320k and 1.28M samples (``--mlp-samples``).
   It sees no image, so what it reaches is a bar any vision policy must clear.
 
+``--candidates 1,4``: each policy is also measured with K sampled plans per observation, the medoid
+kept (``el3dd evaluate --candidates K``), reported as ``POLICY@kK``; ``spread_mm`` is the mean
+distance of the largest K's sampled end points to their mean: the policy's own uncertainty, since
+the scripted expert is deterministic.
+
 The number of training samples each model has seen is reported beside its errors (steps x batch),
 because on 2 cores that, not the data, is what an hour buys.
 
@@ -80,9 +85,14 @@ def main() -> None:
                     help="Distinct training samples the blind MLP fits (the policies train on all of them).")
     ap.add_argument("--mlp-samples", default="20000,80000,320000,1280000",
                     help="Report the blind MLP after it has seen each of these numbers of training samples.")
+    ap.add_argument("--candidates", default="1",
+                    help="Comma list of K: each policy's error with the medoid of K sampled plans (1: one sample).")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    ks = sorted({int(k) for k in args.candidates.split(",")})
+    if ks[0] < 1:
+        raise SystemExit(f"--candidates must be >= 1, got {args.candidates}")
     torch.set_num_threads(args.threads)
     meta = json.loads((args.data / "meta.json").read_text())
     sbert = next((e for e in meta["embeddings"] if e.startswith("sbert")), None)
@@ -104,7 +114,9 @@ def main() -> None:
               "blind_mlp_train_seconds": round(time.perf_counter() - t0, 1), "splits": {}}
     for split, files in (("train", train_files), ("held_out", val_files)):
         ds, idx = load_split(args.data, files, embeddings, args.samples)
-        rows: dict[str, list] = {"stay_still": [], **{f"blind_mlp@{n}": [] for n in mlps}, **{str(p): [] for p, _, _ in policies}}
+        names = {(str(p), k): str(p) if k == 1 else f"{p}@k{k}" for p, _, _ in policies for k in ks}
+        rows: dict[str, list] = {"stay_still": [], **{f"blind_mlp@{n}": [] for n in mlps}, **{v: [] for v in names.values()}}
+        spread: dict[str, list] = {str(p): [] for p, _, _ in policies}
         fixed = []
         for c in range(0, len(idx), 32):
             b = _collate(ds, idx[c : c + 32])
@@ -118,10 +130,20 @@ def main() -> None:
             for p, m, text in policies:
                 inp = m.prepare_inputs(b["pcd"], b["curr_gripper"], b[f"text_{text}"], b.get(f"text_{text}_mask"),
                                        b.get("rgb"), None, b[f"text_{sbert}"] if m.cfg.sbert_dim else None)
-                pred = m.sample(inp, torch.Generator().manual_seed(c))
-                rows[str(p)].append((pred["xyz"][:, -1] - goal).norm(dim=-1))
+                for k in ks:
+                    pred = m.sample(inp, torch.Generator().manual_seed(c), candidates=k)
+                    rows[names[(str(p), k)]].append((pred["xyz"][:, -1] - goal).norm(dim=-1))
+                if ks[-1] > 1:
+                    from el3dd_core.policy.modeling import repeat_batch
+
+                    ends = m.sample(repeat_batch(inp, ks[-1]), torch.Generator().manual_seed(c))["xyz"][:, -1]
+                    ends = ends.view(len(goal), ks[-1], 3)
+                    spread[str(p)].append((ends - ends.mean(1, keepdim=True)).norm(dim=-1).mean(1))
         fixed_arr = np.array(fixed)
         report["splits"][split] = {k: summary(torch.cat(v).numpy() * 1000, fixed_arr) for k, v in rows.items()}
+        if ks[-1] > 1:
+            report.setdefault("spread_mm", {})[split] = {p: round(float(torch.cat(v).mean()) * 1000, 1)
+                                                         for p, v in spread.items()}
     for p, _, _ in policies:
         run = run_of(p)
         state_file = p / "trainer_state.json"  # present in a checkpoint folder

@@ -204,14 +204,14 @@ def test_last_branch_layer_computing_only_trajectory_tokens_is_exact(monkeypatch
 
 
 def test_candidates_return_the_medoid_of_the_samples_of_each_observation():
-    from el3dd_core.policy.modeling import _repeat_batch
+    from el3dd_core.policy.modeling import repeat_batch
 
     torch.manual_seed(0)
     m = DiffuserActor(_tiny(inference_steps=5)).eval()
     batch = _batch(b=2)
     inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
     k = 5
-    every = m.sample(_repeat_batch(inp, k), torch.Generator().manual_seed(7))  # the K draws, observation-major
+    every = m.sample(repeat_batch(inp, k), torch.Generator().manual_seed(7))  # the K draws, observation-major
     trace: dict = {}
     best = m.sample(inp, torch.Generator().manual_seed(7), trace=trace, candidates=k)
     assert best["xyz"].shape == (2, 19, 3) and len(trace["steps"][-1][0]) == 2

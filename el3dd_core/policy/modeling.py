@@ -151,7 +151,7 @@ class DiffuserActor(nn.Module):
         if candidates > 1:
             b = inputs["pcd"].shape[0]
             raw = {} if trace is not None else None
-            out = self.sample(_repeat_batch(inputs, candidates), generator, steps, raw)
+            out = self.sample(repeat_batch(inputs, candidates), generator, steps, raw)
             xyz = out["xyz"].view(b, candidates, *out["xyz"].shape[1:])
             spread = (xyz[:, :, None] - xyz[:, None]).norm(dim=-1).mean(-1).sum(-1)  # (b, K): summed mean distance
             pick = torch.arange(b) * candidates + spread.argmin(1)
@@ -249,12 +249,12 @@ class DiffuserActor(nn.Module):
         return model.eval()
 
 
-def _repeat_batch(x, k: int):
+def repeat_batch(x, k: int):
     """Every tensor of a (nested) input structure repeated ``k`` times along the batch, each in place."""
     if isinstance(x, torch.Tensor):
         return x.repeat_interleave(k, dim=0)
     if isinstance(x, dict):
-        return {n: _repeat_batch(v, k) for n, v in x.items()}
+        return {n: repeat_batch(v, k) for n, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return type(x)(_repeat_batch(v, k) for v in x)
+        return type(x)(repeat_batch(v, k) for v in x)
     return x
