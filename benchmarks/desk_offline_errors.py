@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
-from el3dd_core.policy.modeling import DiffuserActor
+from el3dd_core.policy.modeling import DiffuserActor, medoid_pick, repeat_batch
 from el3dd_core.training.train_policy import _collate, split_files
 from report import emit, run_of
 
@@ -130,15 +130,12 @@ def main() -> None:
             for p, m, text in policies:
                 inp = m.prepare_inputs(b["pcd"], b["curr_gripper"], b[f"text_{text}"], b.get(f"text_{text}_mask"),
                                        b.get("rgb"), None, b[f"text_{sbert}"] if m.cfg.sbert_dim else None)
-                for k in ks:
-                    pred = m.sample(inp, torch.Generator().manual_seed(c), candidates=k)
-                    rows[names[(str(p), k)]].append((pred["xyz"][:, -1] - goal).norm(dim=-1))
-                if ks[-1] > 1:
-                    from el3dd_core.policy.modeling import repeat_batch
-
-                    ends = m.sample(repeat_batch(inp, ks[-1]), torch.Generator().manual_seed(c))["xyz"][:, -1]
-                    ends = ends.view(len(goal), ks[-1], 3)
-                    spread[str(p)].append((ends - ends.mean(1, keepdim=True)).norm(dim=-1).mean(1))
+                for k in ks:  # the K draws of el3dd evaluate --candidates K, drawn once for the medoid and the spread
+                    xyz = m.sample(repeat_batch(inp, k), torch.Generator().manual_seed(c))["xyz"]
+                    rows[names[(str(p), k)]].append((xyz[medoid_pick(xyz, k), -1] - goal).norm(dim=-1))
+                    if k == ks[-1] > 1:
+                        ends = xyz[:, -1].view(len(goal), k, 3)
+                        spread[str(p)].append((ends - ends.mean(1, keepdim=True)).norm(dim=-1).mean(1))
         fixed_arr = np.array(fixed)
         report["splits"][split] = {k: summary(torch.cat(v).numpy() * 1000, fixed_arr) for k, v in rows.items()}
         if ks[-1] > 1:

@@ -148,21 +148,22 @@ class DiffuserActor(nn.Module):
         """
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
-        if candidates > 1:
-            b = inputs["pcd"].shape[0]
-            raw = {} if trace is not None else None
-            out = self.sample(repeat_batch(inputs, candidates), generator, steps, raw)
-            xyz = out["xyz"].view(b, candidates, *out["xyz"].shape[1:])
-            spread = (xyz[:, :, None] - xyz[:, None]).norm(dim=-1).mean(-1).sum(-1)  # (b, K): summed mean distance
-            pick = torch.arange(b) * candidates + spread.argmin(1)
-            if trace is not None:
-                trace["steps"] = [(x[pick], o[pick]) for x, o in raw["steps"]]
-                trace["fps_xyz"] = raw["fps_xyz"][pick]
-            return {k: v[pick] for k, v in out.items()}
-        ctx, lang, mask = self.encode(inputs)
-        if self.vae is not None:
-            return self._sample_latent(ctx, lang, mask, inputs["pcd"].shape[0], generator, steps, trace)
+        ctx, lang, mask = self.encode(inputs)  # once: the K candidates share the observation
         b = inputs["pcd"].shape[0]
+        if candidates == 1:
+            return self._sample_encoded(ctx, lang, mask, b, generator, steps, trace)
+        raw = {} if trace is not None else None
+        out = self._sample_encoded(*repeat_batch((ctx, lang, mask), candidates), b * candidates, generator, steps, raw)
+        pick = medoid_pick(out["xyz"], candidates)
+        if trace is not None:
+            trace["steps"] = [(x[pick], o[pick]) for x, o in raw["steps"]]
+            trace["fps_xyz"] = raw["fps_xyz"][pick]
+        return {k: v[pick] for k, v in out.items()}
+
+    def _sample_encoded(self, ctx, lang, mask, b, generator, steps, trace) -> dict:
+        """Denoise ``b`` trajectories (or latents) from an encoded observation."""
+        if self.vae is not None:
+            return self._sample_latent(ctx, lang, mask, b, generator, steps, trace)
         p, r = self.cfg.num_poses, self.cfg.rotation_dim
         steps = steps or self.cfg.inference_steps
         self.pos_scheduler.set_timesteps(steps)
@@ -247,6 +248,14 @@ class DiffuserActor(nn.Module):
                                   f"unexpected {unexpected[:3]}, wrong shapes {wrong[:3]})")
         model.load_state_dict(state, strict=True)
         return model.eval()
+
+
+def medoid_pick(xyz: torch.Tensor, k: int) -> torch.Tensor:
+    """xyz (B*K, P, 3), K consecutive candidates per observation -> (B,) flat indices of each group's
+    medoid: the candidate with the smallest summed mean-pose distance to the other K - 1."""
+    groups = xyz.view(-1, k, *xyz.shape[1:])
+    cost = (groups[:, :, None] - groups[:, None]).norm(dim=-1).mean(-1).sum(-1)  # (B, K)
+    return torch.arange(groups.shape[0]) * k + cost.argmin(1)
 
 
 def repeat_batch(x, k: int):
