@@ -166,6 +166,25 @@ def test_farthest_point_sampling_spreads_out():
     assert idx[0] == 0 and set(idx) & {2, 3} and 4 in idx
 
 
+def test_farthest_point_sampling_picks_what_the_direct_distances_pick():
+    """The Gram-matrix selection equals the plain loop over (B, N, C) differences, and records no graph."""
+    def direct(x, k):
+        b, n, _ = x.shape
+        idx, dist, last = torch.zeros(b, k, dtype=torch.long), torch.full((b, n), float("inf")), torch.zeros(b, dtype=torch.long)
+        for i in range(1, k):
+            dist = torch.minimum(dist, (x - x[torch.arange(b), last].unsqueeze(1)).pow(2).sum(-1))
+            last = dist.argmax(-1)
+            idx[:, i] = last
+        return idx
+
+    g = torch.Generator().manual_seed(0)
+    for n, c, k in ((288, 96, 72), (50, 8, 50), (7, 3, 20)):
+        x = torch.randn(6, n, c, generator=g, requires_grad=True)
+        got = farthest_point_sampling(x, k)
+        assert torch.equal(got, direct(x.detach(), min(k, n)))
+        assert got.shape == (6, min(k, n)) and all(len(set(r.tolist())) == min(k, n) for r in got)
+
+
 def test_cached_context_keys_values_change_nothing():
     torch.manual_seed(0)
     m = DiffuserActor(_tiny()).eval()

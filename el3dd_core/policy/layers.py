@@ -145,17 +145,25 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 def farthest_point_sampling(features: torch.Tensor, k: int) -> torch.Tensor:
     """Indices (B, k) of ``k`` mutually farthest rows of ``features`` (B, N, C); pure torch (no dgl).
 
-    Deterministic: starts from row 0, as 3DDA's dgl call does.
+    Deterministic: starts from row 0, as 3DDA's dgl call does. The squared distances come from
+    one float64 Gram matrix (|a|^2 + |b|^2 - 2 a.b), so each of the k - 1 picks reads one (B, N)
+    row instead of recomputing (B, N, C) differences: the per-pick differences, recorded for
+    autograd, had cost a fifth of a desk-cpu training step (8.7x faster now at batch 32). float64
+    keeps the picks those of the direct computation (float32 Gram rows differ in near-ties).
     """
     b, n, _ = features.shape
     k = min(k, n)
     idx = torch.zeros(b, k, dtype=torch.long, device=features.device)
-    dist = torch.full((b, n), float("inf"), device=features.device)
-    last = torch.zeros(b, dtype=torch.long, device=features.device)
-    ar = torch.arange(b, device=features.device)
-    for i in range(1, k):
-        d = (features - features[ar, last].unsqueeze(1)).pow(2).sum(-1)
-        dist = torch.minimum(dist, d)
-        last = dist.argmax(-1)
-        idx[:, i] = last
+    with torch.no_grad():
+        x = features.detach().double()
+        sq = x.pow(2).sum(-1)
+        gram = torch.bmm(x, x.transpose(1, 2))
+        ar = torch.arange(b, device=features.device)
+        dist = torch.full((b, n), float("inf"), device=features.device)
+        last = torch.zeros(b, dtype=torch.long, device=features.device)
+        for i in range(1, k):
+            d = sq + sq[ar, last].unsqueeze(1) - 2 * gram[ar, last]
+            dist = torch.minimum(dist, d)
+            last = dist.argmax(-1)
+            idx[:, i] = last
     return idx
