@@ -43,9 +43,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1_000_000,
                     help="Step count of each policy (the clock stops it first unless it fits --minutes); the horizon "
                          "of a cosine schedule.")
+    ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
     ap.add_argument("--warmup-steps", type=int, default=0)
+    ap.add_argument("--memory-cache-gb", type=float, default=0.0,
+                    help="RAM per policy for its read training samples (train-ldm --memory-cache-gb; speed only).")
     ap.add_argument("--candidates", type=int, default=1,
                     help="Plans sampled per planning step, the medoid executed (el3dd evaluate --candidates); the "
                          "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
@@ -64,6 +67,7 @@ def main() -> None:
             train.append(el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
                                   "--steps", str(args.steps), "--max-minutes", str(args.minutes), "--val-every", "1000",
                                   "--checkpoint-every", "500", "--ema", str(args.ema), "--lr", str(args.lr),
+                                  "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
                                   "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps)]
                                  + extra + resume)
     _run_all(train, env)
@@ -81,7 +85,8 @@ def main() -> None:
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
-              "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "lr": args.lr,
+              "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
+              "memory_cache_gb": args.memory_cache_gb, "lr": args.lr,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}

@@ -169,6 +169,8 @@ def train_ldm(
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
+    memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
+                                          help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
     """Train a policy: the 3DDA baseline (action diffusion) or EL3DD (latent diffusion, sbert); torchrun for data parallel."""
@@ -194,7 +196,7 @@ def train_ldm(
                           checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding,
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
                           feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,
-                          augment=augment)
+                          augment=augment, memory_cache_gb=memory_cache_gb)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:

@@ -260,3 +260,34 @@ def test_small_file_pool_closes_files_and_gives_the_same_samples(processed):
         all_open._close(fi)
     with h5py.File(dst / pooled.files[closed[0]], "r+") as h:
         assert "rgb_static" in h
+
+
+def test_memory_cache_gives_the_same_samples_within_its_budget(processed, tiny_rn_name):
+    """Kept samples equal freshly read ones, the budget bounds what is kept, and a kept sample is not
+    read from disk again (its file's image datasets are gone, yet it still comes back)."""
+    from el3dd_core.data.feature_cache import write_feature_cache
+    from el3dd_core.encoders.image import ClipResNetTrunk
+
+    _, dst, _ = processed
+    plain = EpisodeDataset(dst, DatasetConfig())
+    one = plain[0]
+    per_sample = sum(one[k].numel() * one[k].element_size() for k in ("rgb", "pcd"))
+    kept = EpisodeDataset(dst, DatasetConfig(memory_cache_gb=2.5 * per_sample / 2**30))
+    for _ in range(2):
+        for i in range(len(kept)):
+            a, b = plain[i], kept[i]
+            for k in ("pcd", "rgb", "trajectory", "curr_gripper"):
+                assert torch.equal(a[k], b[k]), k
+    assert kept.memory_cached == (2, 2 * per_sample)
+    fi = kept.index[0][0]
+    kept._datasets[fi] = {}  # reading the images of sample 0 again would fail
+    assert torch.equal(kept[0]["rgb"], one["rgb"])
+    trunk = ClipResNetTrunk(tiny_rn_name, None)
+    write_feature_cache(dst, trunk)
+    feats = EpisodeDataset(dst, DatasetConfig(feature_cache=trunk.backbone_id, memory_cache_gb=1))
+    first = feats[1]["features"]["res3"].clone()
+    assert torch.equal(feats[1]["features"]["res3"], first) and feats.memory_cached[0] == 1
+    with pytest.raises(ValueError, match="un-augmented"):
+        DatasetConfig(memory_cache_gb=1, augment="rescale")
+    with pytest.raises(ValueError, match="memory_cache_gb"):
+        DatasetConfig(memory_cache_gb=-1)

@@ -8,7 +8,7 @@ import torch
 from safetensors.torch import load_file
 
 from el3dd_core.policy.configuration import PolicyConfig
-from el3dd_core.training.train_policy import TrainConfig, learning_rate, split_files, train
+from el3dd_core.training.train_policy import TrainConfig, ema_decay_at, learning_rate, split_files, train
 
 TINY = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_tokens=1,
             num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=1,
@@ -91,7 +91,9 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
                                           (["--proprio", "full"], "proprio must be"),
                                           (["--augment", "flip"], "augment must be"),
                                           (["--lr-schedule", "step"], "lr_schedule must be"),
-                                          (["--warmup-steps", "1000", "--steps", "10"], "warmup_steps must be")])
+                                          (["--warmup-steps", "1000", "--steps", "10"], "warmup_steps must be"),
+                                          (["--memory-cache-gb", "1", "--augment", "rescale"], "memory cache"),
+                                          (["--memory-cache-gb", "-1"], "memory_cache_gb must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
                        capture_output=True, text=True)
@@ -124,6 +126,34 @@ def test_trained_policy_predicts_from_a_desk_observation(h5data, tmp_path, desk)
     np.testing.assert_allclose(again["xyz"], out["xyz"], atol=1e-5)
     with pytest.raises(ValueError, match="lacks the gripper camera"):
         policy.predict({**obs, "rgb_obs": {"rgb_static": obs["rgb_obs"]["rgb_static"]}}, "open the drawer")
+
+
+def test_ema_ramps_up_its_decay_and_forgets_the_initial_weights(h5data, tmp_path):
+    """Each step's EMA is decay * previous + (1 - decay) * weights, with the decay of ema_decay_at."""
+    assert ema_decay_at(0.999, 0) == 0.1 and ema_decay_at(0.999, 1) == 2 / 11 and ema_decay_at(0.999, 10**5) == 0.999
+    train(h5data, tmp_path / "e", _cfg(steps=3, checkpoint_every=1, val_every=0, ema_decay=0.99),
+          policy_config=PolicyConfig(**TINY))
+    ck = [tmp_path / "e" / "checkpoints" / f"step_{k:08d}" for k in (1, 2, 3)]
+    for k in (1, 2):  # the update after optimizer step k (0-based) gives checkpoint k + 1
+        prev, ema = load_file(str(ck[k - 1] / "ema.safetensors")), load_file(str(ck[k] / "ema.safetensors"))
+        weights, d = load_file(str(ck[k] / "model.safetensors")), ema_decay_at(0.99, k)
+        for n in ema:
+            torch.testing.assert_close(ema[n], d * prev[n] + (1 - d) * weights[n], atol=1e-6, rtol=1e-5)
+    first, w1 = load_file(str(ck[0] / "ema.safetensors")), load_file(str(ck[0] / "model.safetensors"))
+    moved = [n for n in first if not torch.equal(first[n], w1[n])]
+    assert moved  # 10 % of the initial weights are left after one step, not 99 %
+    for n in moved:
+        assert (first[n] - w1[n]).abs().max() < 0.2 * (w1[n].abs().max() + 1e-3)
+
+
+def test_memory_cache_trains_the_same_weights(h5data, tmp_path):
+    """The cache changes the speed only: a run with it (resumed with another budget) equals one without."""
+    train(h5data, tmp_path / "disk", _cfg(val_every=0), policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "ram", _cfg(steps=2, val_every=0, memory_cache_gb=1), policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "ram", _cfg(val_every=0, memory_cache_gb=0.001), resume=True, policy_config=PolicyConfig(**TINY))
+    a = load_file(str(tmp_path / "disk" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "ram" / "final" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_resume_is_bit_exact_with_augmentation(h5data, tmp_path):

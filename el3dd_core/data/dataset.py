@@ -38,6 +38,11 @@ class DatasetConfig:
     observations: ``"keyposes"`` (3DDA: one sample per keypose interval, observed at its start) or
         ``"frames"`` (every frame, each with the trajectory to its next keypose: about 9x the
         samples, and the off-keypose states a policy meets when it replans between keyposes).
+    memory_cache_gb: keep the finished images and points of up to this many GB of samples in RAM
+        (0 = off), so that each sample is read, decompressed and lifted once rather than once per
+        draw: the training loop reads on its own thread, and on a 2-core machine that is about a
+        fifth of a desk-cpu step. Samples past the budget are read as usual. Needs augment "none"
+        (augmented samples differ at every draw). Under torchrun every process keeps its own.
     """
 
     cameras: tuple[str, ...] = ("static", "gripper")
@@ -49,8 +54,14 @@ class DatasetConfig:
     embeddings: tuple[str, ...] = ()
     feature_cache: str | None = None
     observations: str = "keyposes"
+    memory_cache_gb: float = 0.0
 
     def __post_init__(self):
+        if self.memory_cache_gb < 0:
+            raise ValueError(f"memory_cache_gb must be >= 0, got {self.memory_cache_gb}")
+        if self.memory_cache_gb and self.augment != "none":
+            raise ValueError("the memory cache keeps un-augmented samples: use augment='none' with it, "
+                             "or set memory_cache_gb to 0")
         if self.feature_cache and self.augment != "none":
             raise ValueError("the feature cache holds features of un-augmented images: use augment='none' with it, "
                              "or train without the cache")
@@ -122,6 +133,15 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each), kept
         self._pid = None
         self._max_open = self._pool_size()
+        # sample index -> (rgb or None, points, features or None), read-only (see memory_cache_gb)
+        self._memory: dict[int, tuple] = {}
+        self._memory_bytes = 0
+        self._memory_limit = int(self.cfg.memory_cache_gb * 2**30)
+
+    @property
+    def memory_cached(self) -> tuple[int, int]:
+        """(samples, bytes) held by the memory cache."""
+        return len(self._memory), self._memory_bytes
 
     def __len__(self) -> int:
         return len(self.index)
@@ -214,17 +234,38 @@ class EpisodeDataset(torch.utils.data.Dataset):
         pad = (0, w - nw, 0, h - nh)
         return F.pad(rgb, pad), F.pad(pts, pad)
 
+    def _observation(self, data: dict, small: dict, s: int):
+        """(rgb (n_cam, 3, h, w) or None, points (n_cam, 3, h, w), cached features or None) of frame s."""
+        rgbs, ptss = zip(*(self._camera(data, small, c, s) for c in self.cfg.cameras))
+        if rgbs[0] is not None:
+            return torch.stack(rgbs), torch.stack(ptss), None
+        c, row = data["cache"], small["cache_rows"][s]
+        features = {lv: torch.stack([torch.from_numpy(c[f"{cam}/{lv}"][row]).float() for cam in self.cfg.cameras])
+                    for lv in c.attrs["levels"]}
+        return None, torch.stack(ptss), features
+
+    def _keep(self, i: int, rgb, pts, features) -> None:
+        tensors = [t for t in (rgb, pts, *(features or {}).values()) if t is not None]
+        size = sum(t.numel() * t.element_size() for t in tensors)
+        if self._memory_bytes + size <= self._memory_limit:  # no eviction: draws are uniform, so any kept set serves alike
+            self._memory[i] = (rgb, pts, features)
+            self._memory_bytes += size
+
     def __getitem__(self, i: int) -> dict:
         fi, s, e = self.index[i]
         self._file(fi)
         small, data = self._small[fi], self._datasets[fi]
         robot = small["robot_obs"]
         pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
-        rgbs, ptss = zip(*(self._camera(data, small, c, s) for c in self.cfg.cameras))
-        pts = torch.stack(ptss)
-        rgb = None if rgbs[0] is None else torch.stack(rgbs)
-        if self.cfg.augment == "rescale":
-            rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
+        kept = self._memory.get(i)
+        if kept is not None:
+            rgb, pts, features = kept
+        else:
+            rgb, pts, features = self._observation(data, small, s)
+            if self.cfg.augment == "rescale":
+                rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
+            elif self._memory_limit:
+                self._keep(i, rgb, pts, features)
         if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}
@@ -242,9 +283,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if rgb is not None:
             sample["rgb"] = rgb
         else:
-            c, row = data["cache"], small["cache_rows"][s]
-            sample["features"] = {lv: torch.stack([torch.from_numpy(c[f"{cam}/{lv}"][row]).float() for cam in self.cfg.cameras])
-                                  for lv in c.attrs["levels"]}
+            sample["features"] = features
         for name, (_, feats, masks) in self.embeddings.items():
             text = sample["instruction"]
             if text not in feats:

@@ -37,7 +37,8 @@ class TrainConfig:
         alone, so a resumed run continues on the same curve. With ``max_minutes`` the cosine still
         runs over ``steps``: choose ``steps`` that fit the budget, or the run stops before the rate has
         decayed.
-    ema_decay: 0 disables the exponential moving average of the weights.
+    ema_decay: 0 disables the exponential moving average of the weights; early steps use a lower
+        decay (``ema_decay_at``), so the average does not keep the random initial weights.
     val_every / checkpoint_every: in steps; 0 disables.
     text_embedding: an embedding name of the dataset (``meta.json["embeddings"]``); None = the first
         CLIP one, else the first.
@@ -51,6 +52,8 @@ class TrainConfig:
     max_minutes: a wall-clock budget: training stops after the step that crosses it (and writes
         its final policy) even before ``steps``; None = no budget. Steps stay deterministic, so a
         budgeted run equals the first N steps of an unbudgeted one.
+    memory_cache_gb: RAM for the training samples' finished images and points (``DatasetConfig``);
+        0 = read every draw from disk. It changes the speed only: the batches are the same.
     """
 
     preset: str = "desk-cpu"
@@ -74,8 +77,13 @@ class TrainConfig:
     feature_cache: str | None = None
     max_minutes: float | None = None
     observations: str = "keyposes"
+    memory_cache_gb: float = 0.0
 
     def __post_init__(self):
+        if self.memory_cache_gb < 0:
+            raise ValueError(f"memory_cache_gb must be >= 0, got {self.memory_cache_gb}")
+        if self.memory_cache_gb and self.augment != "none":
+            raise ValueError("the memory cache keeps un-augmented samples: it cannot be used with augment 'rescale'")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
         if self.lr <= 0:
@@ -106,6 +114,16 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
         return cfg.lr * warm
     progress = min(1.0, max(0.0, (step - cfg.warmup_steps) / (cfg.steps - cfg.warmup_steps)))
     return cfg.lr * warm * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def ema_decay_at(decay: float, step: int) -> float:
+    """The EMA's decay at optimizer step ``step`` (0-based): ``min(decay, (1 + step) / (10 + step))``.
+
+    Why the warmup: the average starts from the random initial weights, and a constant 0.999 would
+    still give them 0.999**764 = 47 % of the weight after 764 steps (a 12-minute run at batch 32).
+    The ramp forgets them within a few steps; from step 9 / (1 - decay) on it is ``decay`` itself.
+    """
+    return min(decay, (1 + step) / (10 + step))
 
 
 def _camera_shapes(h5_path: Path, cameras) -> dict:
@@ -188,7 +206,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     sbert_key = f"text_{sbert}" if sbert else None
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
     dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache,
-                         observations=cfg.observations)
+                         observations=cfg.observations, memory_cache_gb=cfg.memory_cache_gb)
     from el3dd_core.data.embeddings import read_encoder_spec
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
@@ -295,10 +313,11 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
                 group["lr"] = learning_rate(cfg, step)
             opt.step()
             if ema is not None:
+                decay = ema_decay_at(cfg.ema_decay, step)
                 with torch.no_grad():
                     for n, p in model.named_parameters():
                         if n in ema:
-                            ema[n].mul_(cfg.ema_decay).add_(p.detach(), alpha=1 - cfg.ema_decay)
+                            ema[n].mul_(decay).add_(p.detach(), alpha=1 - decay)
             step += 1
             log = {k: round(float(v.detach()), 5) for k, v in out.items()}
             log["lr"] = learning_rate(cfg, step - 1)
