@@ -281,7 +281,9 @@ def test_memory_cache_gives_the_same_samples_within_its_budget(processed, tiny_r
     assert kept.memory_cached == (2, 2 * per_sample)
     fi = kept.index[0][0]
     kept._datasets[fi] = {}  # reading the images of sample 0 again would fail
-    assert torch.equal(kept[0]["rgb"], one["rgb"])
+    changed = kept[0]
+    changed["rgb"].zero_(), changed["pcd"].zero_()  # a caller's in-place change stays its own
+    assert torch.equal(kept[0]["rgb"], one["rgb"]) and torch.equal(kept[0]["pcd"], one["pcd"])
     trunk = ClipResNetTrunk(tiny_rn_name, None)
     write_feature_cache(dst, trunk)
     feats = EpisodeDataset(dst, DatasetConfig(feature_cache=trunk.backbone_id, memory_cache_gb=1))

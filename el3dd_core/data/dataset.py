@@ -133,7 +133,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each), kept
         self._pid = None
         self._max_open = self._pool_size()
-        # sample index -> (rgb or None, points, features or None), read-only (see memory_cache_gb)
+        # sample index -> (rgb or None, points, features or None) (see memory_cache_gb)
         self._memory: dict[int, tuple] = {}
         self._memory_bytes = 0
         self._memory_limit = int(self.cfg.memory_cache_gb * 2**30)
@@ -258,8 +258,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
         robot = small["robot_obs"]
         pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
         kept = self._memory.get(i)
-        if kept is not None:
-            rgb, pts, features = kept
+        if kept is not None:  # copies: a caller changing a sample in place must not change the cache
+            rgb, pts, features = (None if kept[0] is None else kept[0].clone(), kept[1].clone(),
+                                  None if kept[2] is None else {k: v.clone() for k, v in kept[2].items()})
         else:
             rgb, pts, features = self._observation(data, small, s)
             if self.cfg.augment == "rescale":

@@ -1,0 +1,90 @@
+"""Where a desk-cpu EL3DD training step's time goes, on a real preprocessed dataset: reading the
+batch (from disk, and from the memory cache) and the step itself (forward, backward, AdamW), per
+sample, at several batch sizes. Random weights (the cost does not depend on them), one thread by
+default: the desk quality benchmark trains two policies at once, one thread each.
+
+    python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8,32 --out benchmarks/results/desk_train_step.json
+
+The memory-cache rows read the same samples twice and time the second pass, so they show a
+cache that holds the whole set; the disk rows first open every file and read its small arrays,
+as a long run has done after its first few thousand samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+from el3dd_core.policy.configuration import preset
+from el3dd_core.policy.modeling import DiffuserActor
+from el3dd_core.training.train_policy import _collate, split_files
+from el3dd_core.vae.configuration import VAEConfig
+from report import emit
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
+    ap.add_argument("--batches", default="8,32", help="Comma list of batch sizes.")
+    ap.add_argument("--repeats", type=int, default=7, help="Timed steps per batch size (median reported).")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    meta = json.loads((args.data / "meta.json").read_text())
+    sbert = next((n for n in meta["embeddings"] if n.startswith("sbert")), None)
+    if sbert is None:
+        raise SystemExit(f"{args.data}: no S-BERT embedding (preprocess with --sbert-model)")
+    files = split_files(meta["files"], 0.1)[0]
+    disk = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,)), files=files)
+    ram = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,), memory_cache_gb=64), files=files)
+    key = f"text_{sbert}"
+    cfg = preset("desk-cpu")
+    first = disk[0]
+    cfg.text_dim = cfg.sbert_dim = int(first[key].shape[-1])
+    cfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
+    cfg.diffusion, cfg.vae = "latent", VAEConfig(num_poses=cfg.num_poses).to_dict()
+    torch.manual_seed(0)
+    model = DiffuserActor(cfg).train()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-4)
+    for fi in range(len(disk.files)):  # open every file once, as a long run has
+        disk._file(fi)
+    g = torch.Generator().manual_seed(0)
+    report = {"benchmark": "desk_train_step", "data": str(args.data), "threads": args.threads,
+              "preset": "desk-cpu", "diffusion": "latent + sbert", "samples": len(disk), "batches": {}}
+    for b in (int(x) for x in args.batches.split(",")):
+        load_disk, load_ram, step = [], [], []
+        for r in range(args.repeats + 1):
+            idx = torch.randint(0, len(disk), (b,), generator=g)
+            t = time.perf_counter()
+            batch = _collate(disk, idx)
+            t_disk = time.perf_counter() - t
+            _collate(ram, idx)  # fills the cache
+            t = time.perf_counter()
+            _collate(ram, idx)
+            t_ram = time.perf_counter() - t
+            t = time.perf_counter()
+            out = model(batch, key, model.draw_noise(b, g), key)
+            opt.zero_grad(set_to_none=True)
+            out["loss"].backward()
+            opt.step()
+            t_step = time.perf_counter() - t
+            if r:  # the first round warms up
+                load_disk.append(t_disk), load_ram.append(t_ram), step.append(t_step)
+        ms = lambda xs: round(1000 * float(np.median(xs)) / b, 2)  # noqa: E731
+        row = {"load_disk_ms_per_sample": ms(load_disk), "load_memory_ms_per_sample": ms(load_ram),
+               "step_ms_per_sample": ms(step)}
+        row["samples_per_s_disk"] = round(1000 / (row["load_disk_ms_per_sample"] + row["step_ms_per_sample"]), 1)
+        row["samples_per_s_memory"] = round(1000 / (row["load_memory_ms_per_sample"] + row["step_ms_per_sample"]), 1)
+        report["batches"][str(b)] = row
+    emit(report, args.out)
+
+
+if __name__ == "__main__":
+    main()
