@@ -168,6 +168,12 @@ def train_ldm(
                                      help="Training observations: keyposes (3DDA) or frames (every frame, to its next keypose)."),
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
+    token_stride: int = typer.Option(None, "--token-stride",
+                                     help="Pixels per scene token: 8 (3DDA) or 4 (cnn backbone only); default: the preset's."),
+    fps_factor: int = typer.Option(None, "--fps-factor",
+                                   help="Farthest point sampling keeps ceil(tokens / this); default: the preset's."),
+    rotary_scale: float = typer.Option(None, "--rotary-scale",
+                                       help="Multiply the 3D rotary frequencies by this (3DDA: 1); default: the preset's."),
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
                                           help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
@@ -201,6 +207,12 @@ def train_ldm(
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:
             pcfg.proprio = proprio
+        if token_stride is not None:
+            pcfg.token_stride = token_stride
+        if fps_factor is not None:
+            pcfg.fps_factor = fps_factor
+        if rotary_scale is not None:
+            pcfg.rotary_scale = rotary_scale
         if "lseg" in comps:
             pcfg.backbone, pcfg.lseg_size = "lseg", lseg_size
         if backbone_weights is not None:

@@ -160,6 +160,44 @@ def test_presets_and_bad_config():
         PolicyConfig(embedding_dim=100, num_heads=8)
 
 
+def test_stride_four_tokens_cover_the_image_four_times_as_densely():
+    """token_stride 4: a (size/4)^2 grid per camera, each token at its 4x4 patch's centre (bilinear:
+    the mean of the 2x2 central points);
+    still translation invariant; refused for the pretrained backbones (they give stride 8)."""
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(token_stride=4)).eval()
+    assert m.cfg.tokens_per_camera == 64
+    batch = _batch()
+    inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
+    scene, pos, _, _ = m.encoder(inp["rgb"], inp["pcd"], inp["text"], inp["text_mask"])
+    assert scene.shape[1] == pos.shape[1] == 2 * 64
+    centre = inp["pcd"][0, 0].unfold(1, 4, 4).unfold(2, 4, 4)[..., 1:3, 1:3].mean((-1, -2))  # (3, 8, 8)
+    torch.testing.assert_close(pos[0, :64], centre.flatten(1).T, atol=1e-6, rtol=1e-6)
+    a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
+    torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
+    assert torch.isfinite(DiffuserActor(_tiny(token_stride=4)).compute_loss(batch, "text")["loss"])
+    with pytest.raises(ValueError, match="needs the 'cnn' backbone"):
+        _tiny(backbone="clip_rn50", token_stride=4)
+    with pytest.raises(ValueError, match="token_stride must be 4 or 8"):
+        _tiny(token_stride=2)
+
+
+def test_rotary_scale_multiplies_the_frequencies_and_keeps_translation_invariance():
+    from el3dd_core.policy.layers import RotaryPositionEncoding3D
+
+    xyz = torch.rand(2, 5, 3) * 2 - 1
+    for a, b in zip(RotaryPositionEncoding3D(24, 30.0)(xyz), RotaryPositionEncoding3D(24)(30.0 * xyz)):
+        torch.testing.assert_close(a, b)
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(rotary_scale=30.0)).eval()
+    a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
+    torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
+    torch.manual_seed(0)
+    assert not torch.allclose(_predict(DiffuserActor(_tiny()).eval(), _batch())["xyz"], a["xyz"], atol=1e-4)
+    with pytest.raises(ValueError, match="rotary_scale must be > 0"):
+        _tiny(rotary_scale=0.0)
+
+
 def test_farthest_point_sampling_spreads_out():
     x = torch.tensor([[[0.0, 0], [0.01, 0], [1, 0], [1.01, 0], [0, 1], [0.5, 0.5]]])
     idx = farthest_point_sampling(x, 3)[0].tolist()

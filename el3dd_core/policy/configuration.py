@@ -23,8 +23,19 @@ class PolicyConfig:
         for "lseg" the weights are the LSeg checkpoint file (demo_e200.ckpt) or "random".
     lseg_size: "full" (the released checkpoint's sizes) or "tiny" (tests, laptops).
     image_size: square input side after the crop (160 = CALVIN's 200 cropped to 20:180).
+    token_stride: pixels per scene token along each image axis. 8 is 3DDA's stride-8 grid (the
+        only choice for the pretrained backbones); the "cnn" backbone also offers 4. Why: a token's
+        xyz is the point at its patch's centre, and at 96 px a desk block covers less than one
+        stride-8 patch of the static camera (about 8 cm of table), so a from-scratch policy must
+        read where the block sits inside the patch from the features; stride 4 gives 4x the tokens,
+        each with a 4x smaller patch.
     fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
     position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
+    rotary_scale: every frequency of the 3D rotary encoding is multiplied by this (3DDA: 1). Why:
+        3DDA's frequencies run from 1 rad per normalised unit down to 2e-4, and with CALVIN's bounds
+        a unit is about 0.3 m, so the finest one turns by 0.03 rad over a centimetre and only the
+        first three or four vary at all across the workspace: relative attention barely tells apart
+        points a few centimetres away. A scale s makes the finest frequency s rad per unit.
     sbert_dim: width of the pooled S-BERT vector (0 = no ``sbert`` component).
     sbert_combine: "concat" (the vector broadcast to every text token and concatenated along the
         feature axis, then projected: our reading of the paper) or "token" (projected and appended
@@ -61,6 +72,7 @@ class PolicyConfig:
     cnn_width: int = 32
     lseg_size: str = "full"
     image_size: int = 160
+    token_stride: int = 8
     num_cameras: int = 2
     text_dim: int = 512
     text_tokens: int = 16
@@ -73,6 +85,7 @@ class PolicyConfig:
     num_poses: int = 19
     rotation_dim: int = 6
     position_bounds: tuple = CALVIN_REL_BOUNDS
+    rotary_scale: float = 1.0
     position_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(beta_schedule="scaled_linear"))
     rotation_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(beta_schedule="squaredcos_cap_v2"))
     inference_steps: int = 25
@@ -103,10 +116,16 @@ class PolicyConfig:
             raise ValueError(f"embedding_dim {self.embedding_dim} is not divisible by num_heads {self.num_heads}")
         if self.embedding_dim % 6:
             raise ValueError(f"embedding_dim {self.embedding_dim} must be divisible by 6 (3D rotary encoding)")
+        if self.token_stride not in (4, 8):
+            raise ValueError(f"token_stride must be 4 or 8, got {self.token_stride}")
+        if self.token_stride != 8 and self.backbone != "cnn":
+            raise ValueError(f"token_stride {self.token_stride} needs the 'cnn' backbone ({self.backbone!r} gives stride-8 tokens)")
         if self.image_size % 8:
             raise ValueError(f"image_size {self.image_size} must be a multiple of 8 (stride-8 tokens)")
         if self.num_self_attn_layers < 1 or self.fps_factor < 1:
             raise ValueError("num_self_attn_layers and fps_factor must be >= 1")
+        if not self.rotary_scale > 0:
+            raise ValueError(f"rotary_scale must be > 0, got {self.rotary_scale}")
         lo, hi = self.position_bounds
         if any(a >= b for a, b in zip(lo, hi)):
             raise ValueError(f"position_bounds min must be below max, got {self.position_bounds}")
@@ -129,7 +148,7 @@ class PolicyConfig:
 
     @property
     def tokens_per_camera(self) -> int:
-        return (self.image_size // 8) ** 2
+        return (self.image_size // self.token_stride) ** 2
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -160,7 +179,7 @@ PRESETS = {
     "desk-cpu": lambda: PolicyConfig(
         embedding_dim=96, num_heads=4, backbone="cnn", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
-        num_branch_layers=1, fps_factor=4, proprio="pose",
+        num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=30.0,
     ),
 }
 

@@ -39,7 +39,7 @@ class TrajectoryDenoiser(nn.Module):
             self.pos_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 3))
             self.open_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 1))
             self.rot_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.rotation_dim))
-        self.rotary = RotaryPositionEncoding3D(d)
+        self.rotary = RotaryPositionEncoding3D(d, cfg.rotary_scale)
 
     def prepare(self, scene, scene_pos, gripper_pos, lang=None, gripper_state=None):
         """``gripper_state`` (B, 10): world xyz, 6D rotation, open state; used when ``proprio`` is "pose".

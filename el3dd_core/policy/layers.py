@@ -10,16 +10,17 @@ from torch import nn
 
 
 class RotaryPositionEncoding3D(nn.Module):
-    """3DDA's rotary encoding: dim/3 channels per axis, frequencies exp(-ln(1e4) 2i / (dim/3)).
+    """3DDA's rotary encoding: dim/3 channels per axis, frequencies exp(-ln(1e4) 2i / (dim/3)),
+    all multiplied by ``scale`` (3DDA: 1).
 
     Returns (cos, sin), each (B, N, dim), for positions (B, N, 3) normalised to [-1, 1].
     """
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, scale: float = 1.0):
         super().__init__()
         self.per_axis = dim // 3
         i = torch.arange(0, self.per_axis, 2, dtype=torch.float32)
-        self.register_buffer("freq", torch.exp(-math.log(10000.0) * i / self.per_axis), persistent=False)
+        self.register_buffer("freq", scale * torch.exp(-math.log(10000.0) * i / self.per_axis), persistent=False)
 
     def forward(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ang = xyz.unsqueeze(-1) * self.freq  # (B, N, 3, per_axis/2)

@@ -1,7 +1,7 @@
 """Scene encoder: images -> stride-8 feature tokens lifted to 3D, plus projected language tokens.
 
 CLIP ResNet backbone: frozen trunk, trainable FPN whose stride-8 output (res3, fed top-down by
-res4 and res5) gives the tokens. The CNN backbone is a small trainable stride-8 network. Each
+res4 and res5) gives the tokens. The CNN backbone is a small trainable stride-8 (or stride-4) network. Each
 token's position is the camera's world point cloud bilinearly downsampled to the token grid.
 """
 
@@ -32,10 +32,13 @@ class StrideEightFPN(nn.Module):
 
 
 class SmallCNN(nn.Module):
-    def __init__(self, width: int, dim: int):
+    """Five 3x3 convolutions (widths w, w, 2w, 2w, 4w) and a 1x1 projection; the last convolution's
+    stride (2 or 1) makes the output stride 8 or 4."""
+
+    def __init__(self, width: int, dim: int, stride: int = 8):
         super().__init__()
         layers, c = [], 3
-        for out, stride in ((width, 2), (width, 1), (2 * width, 2), (2 * width, 1), (4 * width, 2)):
+        for out, stride in ((width, 2), (width, 1), (2 * width, 2), (2 * width, 1), (4 * width, stride // 4)):
             layers += [nn.Conv2d(c, out, 3, stride, 1, bias=False), nn.GroupNorm(8, out), nn.ReLU()]  # the norm cancels a bias
             c = out
         layers.append(nn.Conv2d(c, dim, 1))
@@ -63,13 +66,13 @@ class SceneEncoder(nn.Module):
             self.trunk = LSegTrunk(weights, cfg.lseg_size)
             self.lseg_proj = nn.Conv2d(self.trunk.channels["lseg"], d, 1)
         else:
-            self.cnn = SmallCNN(cfg.cnn_width, d)
+            self.cnn = SmallCNN(cfg.cnn_width, d, cfg.token_stride)
         concat = cfg.sbert_dim if cfg.sbert_combine == "concat" else 0
         self.text_proj = nn.Linear(cfg.text_dim + concat, d)
         if cfg.sbert_dim and cfg.sbert_combine == "token":
             self.sbert_proj = nn.Linear(cfg.sbert_dim, d)
         self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads, conditioned=False) for _ in range(cfg.num_vl_attn_layers))
-        self.rotary = RotaryPositionEncoding3D(d)
+        self.rotary = RotaryPositionEncoding3D(d, cfg.rotary_scale)
 
     def image_features(self, rgb: torch.Tensor | None, features: dict | None) -> torch.Tensor:
         """(B*ncam, D, h, w) from images (B*ncam, 3, H, W) or cached trunk features."""
