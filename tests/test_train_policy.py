@@ -93,7 +93,10 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
                                           (["--lr-schedule", "step"], "lr_schedule must be"),
                                           (["--warmup-steps", "1000", "--steps", "10"], "warmup_steps must be"),
                                           (["--memory-cache-gb", "1", "--augment", "rescale"], "memory cache"),
-                                          (["--memory-cache-gb", "-1"], "memory_cache_gb must be")])
+                                          (["--memory-cache-gb", "-1"], "memory_cache_gb must be"),
+                                          (["--rotary-scale", "0"], "rotary_scale must be"),
+                                          (["--token-stride", "2"], "token_stride must be"),
+                                          (["--fps-factor", "0"], "fps_factor must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
                        capture_output=True, text=True)

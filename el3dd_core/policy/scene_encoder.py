@@ -35,10 +35,10 @@ class SmallCNN(nn.Module):
     """Five 3x3 convolutions (widths w, w, 2w, 2w, 4w) and a 1x1 projection; the last convolution's
     stride (2 or 1) makes the output stride 8 or 4."""
 
-    def __init__(self, width: int, dim: int, stride: int = 8):
+    def __init__(self, width: int, dim: int, token_stride: int = 8):
         super().__init__()
         layers, c = [], 3
-        for out, stride in ((width, 2), (width, 1), (2 * width, 2), (2 * width, 1), (4 * width, stride // 4)):
+        for out, stride in ((width, 2), (width, 1), (2 * width, 2), (2 * width, 1), (4 * width, token_stride // 4)):
             layers += [nn.Conv2d(c, out, 3, stride, 1, bias=False), nn.GroupNorm(8, out), nn.ReLU()]  # the norm cancels a bias
             c = out
         layers.append(nn.Conv2d(c, dim, 1))
