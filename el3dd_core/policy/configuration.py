@@ -179,7 +179,7 @@ PRESETS = {
     "desk-cpu": lambda: PolicyConfig(
         embedding_dim=96, num_heads=4, backbone="cnn", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
-        num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=30.0,
+        num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0,
     ),
 }
 
