@@ -49,8 +49,9 @@ def summary(err: np.ndarray, fixed: np.ndarray) -> dict:
     return {"all": stats(err), "fixed_object": stats(err[fixed]), "blocks": stats(err[~fixed])}
 
 
-def load_split(data: Path, files: list[str], embeddings: tuple[str, ...], n: int) -> tuple[EpisodeDataset, np.ndarray]:
-    ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings), files=files)
+def load_split(data: Path, files: list[str], embeddings: tuple[str, ...], n: int,
+               observations: str = "keyposes") -> tuple[EpisodeDataset, np.ndarray]:
+    ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings, observations=observations), files=files)
     return ds, np.random.default_rng(0).permutation(len(ds))[:n]
 
 
@@ -87,6 +88,8 @@ def main() -> None:
                     help="Report the blind MLP after it has seen each of these numbers of training samples.")
     ap.add_argument("--candidates", default="1",
                     help="Comma list of K: each policy's error with the medoid of K sampled plans (1: one sample).")
+    ap.add_argument("--observations", default="keyposes", choices=("keyposes", "frames"),
+                    help="Which states to score: the starts of keypose intervals (3DDA's samples) or every frame.")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
@@ -110,10 +113,10 @@ def main() -> None:
     t0 = time.perf_counter()
     mlps = blind_mlps(fit, sbert, [int(v) for v in args.mlp_samples.split(",")])
     report = {"benchmark": "desk_offline_errors", "data": str(args.data), "threads": args.threads,
-              "metric": "distance of the sampled trajectory's last pose to the next keypose",
+              "observations": args.observations, "metric": "distance of the sampled trajectory's last pose to the next keypose",
               "blind_mlp_train_seconds": round(time.perf_counter() - t0, 1), "splits": {}}
     for split, files in (("train", train_files), ("held_out", val_files)):
-        ds, idx = load_split(args.data, files, embeddings, args.samples)
+        ds, idx = load_split(args.data, files, embeddings, args.samples, args.observations)
         names = {(str(p), k): str(p) if k == 1 else f"{p}@k{k}" for p, _, _ in policies for k in ks}
         rows: dict[str, list] = {"stay_still": [], **{f"blind_mlp@{n}": [] for n in mlps}, **{v: [] for v in names.values()}}
         spread: dict[str, list] = {str(p): [] for p, _, _ in policies}

@@ -47,6 +47,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
     ap.add_argument("--warmup-steps", type=int, default=0)
+    ap.add_argument("--observations", default="keyposes", choices=("keyposes", "frames"),
+                    help="Training samples of both policies (train-ldm --observations).")
     ap.add_argument("--memory-cache-gb", type=float, default=0.0,
                     help="RAM per policy for its read training samples (train-ldm --memory-cache-gb; speed only).")
     ap.add_argument("--candidates", type=int, default=1,
@@ -68,7 +70,8 @@ def main() -> None:
                                   "--steps", str(args.steps), "--max-minutes", str(args.minutes), "--val-every", "1000",
                                   "--checkpoint-every", "500", "--ema", str(args.ema), "--lr", str(args.lr),
                                   "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
-                                  "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps)]
+                                  "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
+                                  "--observations", args.observations]
                                  + extra + resume)
     _run_all(train, env)
     trained = time.time()
@@ -86,7 +89,7 @@ def main() -> None:
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
               "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
-              "memory_cache_gb": args.memory_cache_gb, "lr": args.lr,
+              "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
