@@ -229,6 +229,18 @@ def test_resume_refuses_another_policy_config(h5data, tmp_path):
         train(h5data, tmp_path / "r", _cfg(steps=4), resume=True, policy_config=PolicyConfig(**TINY))
 
 
+def test_resume_refuses_other_training_options_but_not_a_longer_run(h5data, tmp_path):
+    """Resuming a keypose run with --observations frames continued the weights on another sample stream
+    without a word (train_config.json kept the old value): refused, naming the field."""
+    train(h5data, tmp_path / "r", _cfg(steps=2), policy_config=PolicyConfig(**TINY))
+    with pytest.raises(ValueError, match="observations: 'keyposes' != 'frames'"):
+        train(h5data, tmp_path / "r", _cfg(steps=4, observations="frames"), resume=True, policy_config=PolicyConfig(**TINY))
+    with pytest.raises(ValueError, match="batch_size"):
+        train(h5data, tmp_path / "r", _cfg(steps=4, batch_size=2), resume=True, policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "r", _cfg(steps=4, val_every=2), resume=True, policy_config=PolicyConfig(**TINY))  # more steps: fine
+    assert (tmp_path / "r" / "checkpoints" / "step_00000004").exists()
+
+
 def test_learning_rate_schedules():
     const = TrainConfig(steps=100, lr=1e-3, warmup_steps=10)
     assert learning_rate(const, 0) == pytest.approx(1e-4) and learning_rate(const, 9) == 1e-3 == learning_rate(const, 99)

@@ -177,6 +177,14 @@ def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, se
     return {"val_pos_mm": round(pos_mm, 2), "val_rot_deg": round(float(rot), 2), "val_gripper_acc": round(acc, 4)}
 
 
+# What a resumed run must share with its start: the samples it draws and how it learns from them. Why:
+# changing one would continue the weights under other rules, and --resume promises the uninterrupted run.
+# steps, max_minutes, checkpoint/validation cadence and the memory cache may change.
+RESUME_FIXED_FIELDS = ("observations", "augment", "batch_size", "seed", "val_fraction", "components", "vae",
+                       "text_embedding", "sbert_embedding", "feature_cache", "lr", "lr_schedule", "warmup_steps",
+                       "weight_decay", "ema_decay")
+
+
 def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = False,
           on_step: Callable[[int, dict], None] | None = None, policy_config: PolicyConfig | None = None) -> dict:
     data, run = Path(data), Path(run)
@@ -260,6 +268,13 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     if ckpt is not None:
         from safetensors.torch import load_file
 
+        if run_cfg_path.exists():
+            started = json.loads(run_cfg_path.read_text())["train"]
+            now = json.loads(json.dumps(asdict(cfg)))
+            changed = [f"{k}: {started.get(k)!r} != {now[k]!r}" for k in RESUME_FIXED_FIELDS if started.get(k, now[k]) != now[k]]
+            if changed:
+                raise ValueError(f"{run_cfg_path}: this run was started with other training options ({'; '.join(changed)}); "
+                                 "resume with the options it was started with, or train into a new --out")
         raw = json.loads((ckpt / "config.json").read_text())
         raw.pop("architecture", None)
         saved = PolicyConfig.from_dict(raw)
