@@ -47,7 +47,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
     ap.add_argument("--warmup-steps", type=int, default=0)
-    ap.add_argument("--observations", default="keyposes", choices=("keyposes", "frames"),
+    ap.add_argument("--observations", default="keyposes", choices=("keyposes", "frames", "mixed"),
                     help="Training samples of both policies (train-ldm --observations).")
     ap.add_argument("--memory-cache-gb", type=float, default=0.0,
                     help="RAM per policy for its read training samples (train-ldm --memory-cache-gb; speed only).")

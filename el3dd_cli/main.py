@@ -165,7 +165,7 @@ def train_ldm(
     feature_cache: str = typer.Option(None, "--feature-cache", help="Read the frozen trunk's features from this cache id."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Wall-clock budget: stop (and write the final policy) after it."),
     observations: str = typer.Option("keyposes", "--observations",
-                                     help="Training observations: keyposes (3DDA) or frames (every frame, to its next keypose)."),
+                                     help="Training observations: keyposes (3DDA), frames (every frame, to its next keypose) or mixed (half interval starts, half any frame)."),
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
     token_stride: int = typer.Option(None, "--token-stride",

@@ -1,7 +1,7 @@
 """Training samples from preprocessed h5 episodes, read lazily.
 
 One sample per (segment, keypose interval): the observation at frame ``s`` (the segment start or
-a keypose; with ``observations="frames"`` every frame) and the trajectory from ``s`` to the next keypose, resampled to ``num_poses - 1`` poses
+a keypose; with ``observations="frames"`` every frame, with ``"mixed"`` both) and the trajectory from ``s`` to the next keypose, resampled to ``num_poses - 1`` poses
 relative to the current gripper (3DDA's targets). Memory stays bounded: only the index
 (file, frame pairs) is held; frames are read on demand, each worker opening its own h5 handles.
 Depth is lifted to world points here, on tensors, in one vectorised op per camera.
@@ -26,6 +26,9 @@ from el3dd_core.geometry.rotations import euler_to_6d
 from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
 
 
+OBSERVATIONS = ("keyposes", "frames", "mixed")
+
+
 @dataclass
 class DatasetConfig:
     """How samples are cut from the episodes.
@@ -37,7 +40,10 @@ class DatasetConfig:
         (``features``: level -> (n_cameras, C, h, w)) instead of ``rgb``. Needs ``augment="none"``.
     observations: ``"keyposes"`` (3DDA: one sample per keypose interval, observed at its start) or
         ``"frames"`` (every frame, each with the trajectory to its next keypose: about 9x the
-        samples, and the off-keypose states a policy meets when it replans between keyposes).
+        samples, and the off-keypose states a policy meets when it replans between keyposes) or
+        ``"mixed"`` (every frame once and each interval start as many times as its interval has
+        frames: about half the draws are interval starts, where the policy is queried most, and
+        half are frames anywhere, the states it reaches when an interval goes imperfectly).
     memory_cache_gb: keep the finished images and points of up to this many GB of samples in RAM
         (0 = off), so that each sample is read, decompressed and lifted once rather than once per
         draw: the training loop reads on its own thread, and on a 2-core machine that is about a
@@ -74,8 +80,8 @@ class DatasetConfig:
             raise ValueError(f"augment must be 'none' or 'rescale', got {self.augment!r}")
         if not 0 < self.rescale_range[0] <= self.rescale_range[1]:
             raise ValueError(f"bad rescale_range {self.rescale_range}")
-        if self.observations not in ("keyposes", "frames"):
-            raise ValueError(f"observations must be 'keyposes' or 'frames', got {self.observations!r}")
+        if self.observations not in OBSERVATIONS:
+            raise ValueError(f"observations must be one of {', '.join(OBSERVATIONS)}; got {self.observations!r}")
         if self.num_poses < 3:
             raise ValueError("num_poses must be >= 3")
 
@@ -109,6 +115,8 @@ class EpisodeDataset(torch.utils.data.Dataset):
             intervals = sample_intervals(keys)
             if self.cfg.observations == "frames":
                 self.index += [(fi, t, e) for s, e in intervals for t in range(s, e)]
+            elif self.cfg.observations == "mixed":
+                self.index += [(fi, t, e) for s, e in intervals for t in [s] * (e - s) + list(range(s, e))]
             else:
                 self.index += [(fi, s, e) for s, e in intervals]
         self.embeddings = {}
@@ -133,14 +141,15 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each), kept
         self._pid = None
         self._max_open = self._pool_size()
-        # sample index -> (rgb or None, points, features or None) (see memory_cache_gb)
-        self._memory: dict[int, tuple] = {}
+        # (file, frame) -> (rgb or None, points, features or None) (see memory_cache_gb); keyed by
+        # frame, not sample index, so that a frame several samples share ("mixed") is kept once
+        self._memory: dict[tuple[int, int], tuple] = {}
         self._memory_bytes = 0
         self._memory_limit = int(self.cfg.memory_cache_gb * 2**30)
 
     @property
     def memory_cached(self) -> tuple[int, int]:
-        """(samples, bytes) held by the memory cache."""
+        """(frames, bytes) held by the memory cache."""
         return len(self._memory), self._memory_bytes
 
     def __len__(self) -> int:
@@ -244,11 +253,11 @@ class EpisodeDataset(torch.utils.data.Dataset):
                     for lv in c.attrs["levels"]}
         return None, torch.stack(ptss), features
 
-    def _keep(self, i: int, rgb, pts, features) -> None:
+    def _keep(self, key: tuple[int, int], rgb, pts, features) -> None:
         tensors = [t for t in (rgb, pts, *(features or {}).values()) if t is not None]
         size = sum(t.numel() * t.element_size() for t in tensors)
         if self._memory_bytes + size <= self._memory_limit:  # no eviction: draws are uniform, so any kept set serves alike
-            self._memory[i] = (rgb, pts, features)
+            self._memory[key] = (rgb, pts, features)
             self._memory_bytes += size
 
     def __getitem__(self, i: int) -> dict:
@@ -257,7 +266,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         small, data = self._small[fi], self._datasets[fi]
         robot = small["robot_obs"]
         pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
-        kept = self._memory.get(i)
+        kept = self._memory.get((fi, s))
         if kept is not None:  # copies: a caller changing a sample in place must not change the cache
             rgb, pts, features = (None if kept[0] is None else kept[0].clone(), kept[1].clone(),
                                   None if kept[2] is None else {k: v.clone() for k, v in kept[2].items()})
@@ -266,7 +275,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             if self.cfg.augment == "rescale":
                 rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
             elif self._memory_limit:
-                self._keep(i, rgb, pts, features)
+                self._keep((fi, s), rgb, pts, features)
         if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from el3dd_core.data.calvin_split import DataError
-from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+from el3dd_core.data.dataset import OBSERVATIONS, DatasetConfig, EpisodeDataset
 from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
 from el3dd_core.policy.configuration import PolicyConfig, preset
@@ -47,7 +47,7 @@ class TrainConfig:
     vae: a train-vae folder: diffusion then runs in its latent space.
     feature_cache: a backbone id under ``DATA/features/`` (``el3dd preprocess --feature-cache``):
         the frozen trunk's features are read instead of computed. Needs augment "none".
-    observations: "keyposes" (3DDA) or "frames": which frames are training observations (see
+    observations: "keyposes" (3DDA), "frames" or "mixed": which frames are training observations (see
         ``DatasetConfig``); validation always uses keypose observations.
     max_minutes: a wall-clock budget: training stops after the step that crosses it (and writes
         its final policy) even before ``steps``; None = no budget. Steps stay deterministic, so a
@@ -99,8 +99,8 @@ class TrainConfig:
         preset(self.preset)  # validates the name
         if self.augment not in ("none", "rescale"):
             raise ValueError(f"augment must be 'none' or 'rescale', got {self.augment!r}")
-        if self.observations not in ("keyposes", "frames"):
-            raise ValueError(f"observations must be 'keyposes' or 'frames', got {self.observations!r}")
+        if self.observations not in OBSERVATIONS:
+            raise ValueError(f"observations must be one of {', '.join(OBSERVATIONS)}; got {self.observations!r}")
         self.components = tuple(self.components)
         bad = [c for c in self.components if c not in ("sbert", "lseg")]
         if bad:
