@@ -271,3 +271,33 @@ def test_cosine_run_resumes_on_its_curve_and_logs_the_rate(h5data, tmp_path):
     b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_mixed_observations_draw_interval_starts_half_the_time(h5data):
+    """"mixed": every frame once and each interval start once per frame of its interval, so about
+    half the draws are starts; a start shared by many samples is read and cached once."""
+    from collections import Counter
+
+    from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+
+    keyed = EpisodeDataset(h5data, DatasetConfig())
+    every = EpisodeDataset(h5data, DatasetConfig(observations="frames"))
+    mixed = EpisodeDataset(h5data, DatasetConfig(observations="mixed", memory_cache_gb=1))
+    assert len(mixed) == 2 * len(every) and set(mixed.index) == set(every.index)
+    counts = Counter(mixed.index)
+    for f, s, e in keyed.index:
+        assert counts[(f, s, e)] == e - s + 1
+    assert all(counts[x] == 1 for x in every.index if x not in set(keyed.index))
+    assert sum(counts[x] for x in keyed.index) > len(mixed) / 2
+    first = mixed.index[0]
+    copies = [i for i, x in enumerate(mixed.index) if x == first]
+    assert len(copies) > 1
+    a = mixed[copies[0]]
+    assert mixed.memory_cached[0] == 1
+    b = mixed[copies[-1]]
+    assert mixed.memory_cached[0] == 1  # the second copy came from the cache, not a second entry
+    assert torch.equal(a["pcd"], b["pcd"]) and torch.equal(a["trajectory"], b["trajectory"])
+    assert a["frame"] == b["frame"] == first[1]
+    assert TrainConfig(observations="mixed").observations == "mixed"
+    with pytest.raises(ValueError, match="keyposes, frames, mixed"):
+        TrainConfig(observations="all")
