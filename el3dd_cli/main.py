@@ -66,6 +66,8 @@ def preprocess(
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip bad segments and report them instead of stopping."),
     targets: str = typer.Option("actions", "--targets",
                                 help="Trajectory targets from the commanded 'actions' (executable) or the observed 'states' (3DDA)."),
+    keypose_start: str = typer.Option("gap", "--keypose-start",
+                                      help="'gap': no acceleration keypose within 5 frames of a segment's start; '3dda': 3DDA's rule."),
     text_encoders: str = typer.Option("sbert", "--text-encoders", help="Comma list of sbert, clip; or none."),
     sbert_model: str = typer.Option("sentence-transformers/all-mpnet-base-v2", "--sbert-model",
                                     help="Hub name, local path, or 'minilm' (the packaged offline all-MiniLM-L6-v2)."),
@@ -89,7 +91,8 @@ def preprocess(
     if unknown:
         fail(f"--text-encoders: unknown encoder(s) {', '.join(unknown)} (choose from sbert, clip, none)")
     try:
-        cfg = PreprocessConfig(split=split, num_poses=num_poses, skip_bad=skip_bad, targets=targets)
+        cfg = PreprocessConfig(split=split, num_poses=num_poses, skip_bad=skip_bad, targets=targets,
+                               keypose_start=keypose_start)
         total = len(read_segments(resolve_split(src, split)))
         encoders = []
         for n in names:  # load first: a missing model must not cost a whole conversion

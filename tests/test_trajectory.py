@@ -23,6 +23,33 @@ def test_keyposes_include_gripper_change_and_last_frame():
     assert all(abs(a - b) >= 5 for a in peaks for b in peaks if a != b)
 
 
+def _from_rest():
+    """The desk expert's kind of segment: at rest, a smooth (cosine) 30-frame move, a settle, a grasp."""
+    s = 0.5 - 0.5 * np.cos(np.pi * np.linspace(0, 1, 30))
+    pos = np.concatenate([np.zeros((1, 3)), np.outer(s, [0.2, 0.05, -0.1]), np.tile([0.2, 0.05, -0.1], (19, 1))])
+    grip = np.ones(len(pos), bool)
+    grip[40:] = False
+    return pos, grip
+
+
+def test_keyposes_keep_the_min_gap_from_a_segment_that_starts_at_rest():
+    """3DDA's rule puts the first keypose where the arm sets off (frame 1 or 2: the largest
+    acceleration), so the sample observed at rest would be trained to move a few millimetres; the
+    default keeps acceleration keyposes 5 frames from the start. Gripper changes stay keyposes anywhere."""
+    pos, grip = _from_rest()
+    old = keyposes(pos, grip, start="3dda")
+    new = keyposes(pos, grip)
+    assert old[0] <= 2 and np.linalg.norm(pos[old[0]] - pos[0]) < 0.005
+    assert new[0] >= 5 and np.linalg.norm(pos[new[0]] - pos[0]) > 0.05
+    assert set(new) == set(old) - {k for k in old if k < 5}  # only the peaks near the start differ
+    assert {39, 40, len(pos) - 1} <= set(new)
+    grip_early = np.ones(len(pos), bool)
+    grip_early[2:] = False
+    assert {1, 2} <= set(keyposes(pos, grip_early))
+    with pytest.raises(ValueError, match="keypose start"):
+        keyposes(pos, grip, start="first")
+
+
 def test_resample_ends_on_the_keypose():
     pos, euler, grip = _segment()
     xyz, mats, opens = resample(pos, euler, grip, 10, 40, 20)

@@ -18,7 +18,7 @@ import numpy as np
 
 from el3dd_core.data.embeddings import embedding_file, write_embeddings
 from el3dd_core.data.calvin_split import DataError, Segment, check_task, read_frame, read_segments, resolve_split, scene_of
-from el3dd_core.geometry.trajectory import TARGET_SOURCES, keyposes, sample_intervals, sample_targets
+from el3dd_core.geometry.trajectory import KEYPOSE_STARTS, TARGET_SOURCES, keyposes, sample_intervals, sample_targets
 from el3dd_core.io import atomic_path, write_json
 from el3dd_core.sim import cameras as C
 
@@ -31,13 +31,17 @@ VECTOR_KEYS = ("robot_obs", "scene_obs", "actions", "rel_actions")
 class PreprocessConfig:
     """targets: what the trajectory targets resample: "actions" (the commanded absolute poses, which
     is what a policy's output is executed as) or "states" (3DDA: the observed TCP poses, which lag
-    the commands and stop one step short of each segment's success). See ``sample_targets``."""
+    the commands and stop one step short of each segment's success). See ``sample_targets``.
+    keypose_start: "gap" (no acceleration keypose within 5 frames of a segment's first frame) or
+    "3dda" (3DDA's rule, exactly). See ``keyposes``: from rest, 3DDA's rule makes the first sample
+    of a segment a 1-3 cm step."""
 
     split: str = "training"
     num_poses: int = 20  # resampled poses per keypose-to-keypose trajectory, the first then dropped
     skip_bad: bool = False
     compression: str = "lzf"
     targets: str = "actions"
+    keypose_start: str = "gap"
 
     def __post_init__(self):
         if self.split not in ("training", "validation"):
@@ -48,6 +52,8 @@ class PreprocessConfig:
             raise DataError(f"--compression must be lzf, gzip or none, got {self.compression!r}")
         if self.targets not in TARGET_SOURCES:
             raise DataError(f"--targets must be {' or '.join(TARGET_SOURCES)}, got {self.targets!r}")
+        if self.keypose_start not in KEYPOSE_STARTS:
+            raise DataError(f"--keypose-start must be {' or '.join(KEYPOSE_STARTS)}, got {self.keypose_start!r}")
 
 
 @dataclass
@@ -67,7 +73,7 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
     frames = [read_frame(split_dir, f) for f in range(seg.start, seg.end + 1)]
     stack = {k: np.stack([f[k] for f in frames]) for k in IMAGE_KEYS + VECTOR_KEYS}
     robot = stack["robot_obs"]
-    keys = keyposes(robot[:, :3], robot[:, 14] > 0)
+    keys = keyposes(robot[:, :3], robot[:, 14] > 0, start=cfg.keypose_start)
     t = len(frames)
     static_K = np.broadcast_to(C.STATIC.intrinsics, (t, 3, 3))
     gripper_K = np.broadcast_to(C.GRIPPER.intrinsics, (t, 3, 3))
@@ -98,6 +104,7 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
             g = h.create_group("targets")
             g.attrs["num_poses"] = cfg.num_poses
             g.attrs["source"] = cfg.targets
+            g.attrs["keypose_start"] = cfg.keypose_start
             g.create_dataset("start", data=np.array([a for a, _ in pairs], dtype=np.int64))
             g.create_dataset("end", data=np.array([b for _, b in pairs], dtype=np.int64))
             for k in ("trajectory", "open", "abs_xyz"):
@@ -105,7 +112,7 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
     rel = np.concatenate([tg["trajectory"][:, :3] for tg in targets]) if targets else np.zeros((1, 3))
     lo, hi = rel.min(0), rel.max(0)
     return {"index": seg.index, "file": str(out.relative_to(dst)), "frames": t, "task": seg.task,
-            "num_poses": cfg.num_poses, "targets": cfg.targets,
+            "num_poses": cfg.num_poses, "targets": cfg.targets, "keypose_start": cfg.keypose_start,
             "instruction": seg.instruction, "keyposes": len(keys), "rel_min": lo.tolist(), "rel_max": hi.tolist(),
             "actions_sum": stack["actions"].sum(0).tolist(), "actions_sq": (stack["actions"] ** 2).sum(0).tolist(),
             "actions_min": stack["actions"].min(0).tolist(), "actions_max": stack["actions"].max(0).tolist()}
@@ -178,10 +185,12 @@ def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessCo
 
 def _check_settings(dst: Path, have: dict, cfg: PreprocessConfig) -> None:
     """Resuming must not mix targets of two settings in one dataset."""
-    got = (int(have.get("num_poses", cfg.num_poses)), have.get("targets", "states"))
-    if got != (cfg.num_poses, cfg.targets):
-        raise DataError(f"{dst}: holds data preprocessed with --num-poses {got[0]} --targets {got[1]}; "
-                        f"choose another --out for --num-poses {cfg.num_poses} --targets {cfg.targets}")
+    # Data written before an option existed was made the only way there was then.
+    got = (int(have.get("num_poses", cfg.num_poses)), have.get("targets", "states"), have.get("keypose_start", "3dda"))
+    if got != (cfg.num_poses, cfg.targets, cfg.keypose_start):
+        raise DataError(f"{dst}: holds data preprocessed with --num-poses {got[0]} --targets {got[1]} "
+                        f"--keypose-start {got[2]}; choose another --out for --num-poses {cfg.num_poses} "
+                        f"--targets {cfg.targets} --keypose-start {cfg.keypose_start}")
 
 
 def _convert(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfig) -> dict | str:
@@ -205,7 +214,7 @@ def _meta(split_dir: Path, dst: Path, cfg: PreprocessConfig, summaries: list[dic
     write_json(dst / "instructions.json", instructions)
     return {
         "schema_version": SCHEMA_VERSION, "source": str(split_dir.resolve()), "split": cfg.split,
-        "num_poses": cfg.num_poses, "targets": cfg.targets, "segments": len(summaries), "frames": frames,
+        "num_poses": cfg.num_poses, "targets": cfg.targets, "keypose_start": cfg.keypose_start, "segments": len(summaries), "frames": frames,
         "files": [s["file"] for s in summaries], "bad_segments": bad,
         # Relative-to-gripper trajectory bounds padded by 1 cm, as 3DDA pads its CALVIN bounds.
         "position_bounds": {"min": (lo - 0.01).tolist(), "max": (hi + 0.01).tolist()},
