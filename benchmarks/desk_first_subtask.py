@@ -128,7 +128,7 @@ def main() -> None:
         "median_first_plan_mm": median("first_plan_mm"),
         "median_expert_first_waypoint_mm": median("expert_first_waypoint_mm"),
         "median_first_waypoint_min_mm": median("first_waypoint_min_mm"),
-        "first_waypoint_within": {f"{int(1000 * t)}mm": round(float(np.mean(np.array(first) < t)), 3) for t in THRESHOLDS_M},
+        "first_waypoint_within": {f"{int(1000 * t)}mm": round(float(np.mean(np.array(first) < 1000 * t)), 3) for t in THRESHOLDS_M},
         "seconds": round(time.perf_counter() - t0, 1), "rows": rows,
     }
     emit(report, args.out)

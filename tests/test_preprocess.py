@@ -199,24 +199,31 @@ def test_state_targets_are_3dda_and_settings_do_not_mix(processed, tmp_path):
 
 def test_keypose_start_is_recorded_and_settings_do_not_mix(processed, tmp_path):
     """``--keypose-start`` changes the targets, so it is written to meta and each episode, and a
-    folder made with the other rule (or before the option, which was 3DDA's rule) is not resumed."""
+    folder made with the other rule is not resumed; one made before the option (3DDA's rule, the
+    default) is."""
+    from el3dd_core.geometry.trajectory import keyposes
+
     src, dst, meta = processed
+    assert meta["keypose_start"] == "3dda"
+    out = tmp_path / "gap"
+    meta = preprocess(src, out, PreprocessConfig(keypose_start="gap"))
     assert meta["keypose_start"] == "gap"
-    with h5py.File(dst / meta["files"][0], "r") as h:
+    with h5py.File(out / meta["files"][0], "r") as h:
         assert h["targets"].attrs["keypose_start"] == "gap"
-        from el3dd_core.geometry.trajectory import keyposes
         robot = h["robot_obs"][:]
-        np.testing.assert_array_equal(h["keyposes"][:], keyposes(robot[:, :3], robot[:, 14] > 0))
-    out = tmp_path / "k3dda"
-    assert preprocess(src, out, PreprocessConfig(keypose_start="3dda"))["keypose_start"] == "3dda"
-    with pytest.raises(DataError, match="--keypose-start 3dda"):
+        np.testing.assert_array_equal(h["keyposes"][:], keyposes(robot[:, :3], robot[:, 14] > 0, start="gap"))
+        np.testing.assert_array_equal(h["targets/start"][1:], h["keyposes"][:-1])
+    with pytest.raises(DataError, match="--keypose-start gap"):
         preprocess(src, out, PreprocessConfig())
-    for f in [out / "meta.json", *(out / ".segments").glob("*.json")]:  # as written before the option
+    before = tmp_path / "before"
+    shutil.copytree(dst, before)
+    for f in [before / "meta.json", *(before / ".segments").glob("*.json")]:  # as written before the option
         old = json.loads(f.read_text())
         old.pop("keypose_start")
         f.write_text(json.dumps(old))
+    assert preprocess(src, before, PreprocessConfig())["keypose_start"] == "3dda"
     with pytest.raises(DataError, match="--keypose-start 3dda"):
-        preprocess(src, out, PreprocessConfig())
+        preprocess(src, before, PreprocessConfig(keypose_start="gap"))
     with pytest.raises(DataError, match="--keypose-start must be"):
         PreprocessConfig(keypose_start="first")
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "preprocess", str(src), "--out", str(tmp_path / "x"),

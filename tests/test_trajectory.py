@@ -33,19 +33,20 @@ def _from_rest():
 
 
 def test_keyposes_keep_the_min_gap_from_a_segment_that_starts_at_rest():
-    """3DDA's rule puts the first keypose where the arm sets off (frame 1 or 2: the largest
-    acceleration), so the sample observed at rest would be trained to move a few millimetres; the
-    default keeps acceleration keyposes 5 frames from the start. Gripper changes stay keyposes anywhere."""
+    """3DDA's rule (the default) puts the first keypose where the arm sets off (frame 1 or 2: the
+    largest acceleration), so the sample observed at rest is trained to move a few millimetres;
+    "gap" keeps acceleration keyposes 5 frames from the start. Gripper changes stay keyposes anywhere."""
     pos, grip = _from_rest()
-    old = keyposes(pos, grip, start="3dda")
-    new = keyposes(pos, grip)
+    old = keyposes(pos, grip)
+    np.testing.assert_array_equal(old, keyposes(pos, grip, start="3dda"))
+    new = keyposes(pos, grip, start="gap")
     assert old[0] <= 2 and np.linalg.norm(pos[old[0]] - pos[0]) < 0.005
     assert new[0] >= 5 and np.linalg.norm(pos[new[0]] - pos[0]) > 0.05
     assert set(new) == set(old) - {k for k in old if k < 5}  # only the peaks near the start differ
     assert {39, 40, len(pos) - 1} <= set(new)
     grip_early = np.ones(len(pos), bool)
     grip_early[2:] = False
-    assert {1, 2} <= set(keyposes(pos, grip_early))
+    assert {1, 2} <= set(keyposes(pos, grip_early, start="gap"))
     with pytest.raises(ValueError, match="keypose start"):
         keyposes(pos, grip, start="first")
 

@@ -32,16 +32,16 @@ class PreprocessConfig:
     """targets: what the trajectory targets resample: "actions" (the commanded absolute poses, which
     is what a policy's output is executed as) or "states" (3DDA: the observed TCP poses, which lag
     the commands and stop one step short of each segment's success). See ``sample_targets``.
-    keypose_start: "gap" (no acceleration keypose within 5 frames of a segment's first frame) or
-    "3dda" (3DDA's rule, exactly). See ``keyposes``: from rest, 3DDA's rule makes the first sample
-    of a segment a 1-3 cm step."""
+    keypose_start: "3dda" (3DDA's keypose rule, exactly) or "gap" (also no acceleration keypose within
+    5 frames of a segment's first frame). See ``keyposes``: from rest, 3DDA's rule makes the first
+    sample of a segment a step of a few centimetres."""
 
     split: str = "training"
     num_poses: int = 20  # resampled poses per keypose-to-keypose trajectory, the first then dropped
     skip_bad: bool = False
     compression: str = "lzf"
     targets: str = "actions"
-    keypose_start: str = "gap"
+    keypose_start: str = "3dda"
 
     def __post_init__(self):
         if self.split not in ("training", "validation"):

@@ -2,8 +2,8 @@
 
 Keyposes (3DDA's heuristic for CALVIN): local maxima of the end-effector acceleration that lie in
 the top 20 %, at least 5 frames apart; every gripper open/close change and the frame before it;
-and the last frame. ``start="gap"`` (el3dd's default) also keeps the acceleration peaks at least 5
-frames from the segment's first frame; ``start="3dda"`` is 3DDA's rule, which does not. The trajectory from a frame to the next keypose is resampled (cubic spline
+and the last frame. ``start="gap"`` also keeps the acceleration peaks at least 5 frames from the
+segment's first frame; ``start="3dda"`` (the default) is 3DDA's rule, which does not. The trajectory from a frame to the next keypose is resampled (cubic spline
 for xyz, slerp for rotation, step for the gripper) to ``num_poses`` points, the first of which
 (the current pose) is dropped.
 """
@@ -17,22 +17,22 @@ from scipy.spatial.transform import Rotation, Slerp
 from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_6d, wrap_angle
 
 
-KEYPOSE_STARTS = ("gap", "3dda")
+KEYPOSE_STARTS = ("3dda", "gap")
 
 
 def keyposes(tcp_pos: np.ndarray, gripper_open: np.ndarray, top_fraction: float = 0.2, min_gap: int = 5,
-             start: str = "gap") -> np.ndarray:
+             start: str = "3dda") -> np.ndarray:
     """Sorted keypose frame indices of one segment (T frames). Never includes frame 0 unless T == 1.
 
     ``start``: "gap" counts frame 0 as a chosen keypose for the ``min_gap`` rule, "3dda" does not.
-    Why: a segment that starts from rest (every desk segment: a subtask begins when the last one is
-    done) has its largest acceleration when the arm sets off, one or two frames in. Under 3DDA's
-    rule that frame becomes the first keypose, so the sample observed at frame 0, which is the
-    state a policy is queried in at the start of every subtask, is trained to move 1-3 cm (the
-    commanded pose one or two steps on), and closed loop the policy creeps: each plan ends at rest
-    and looks like frame 0 again. 307 of 862 desk segments had their first keypose at frame 1 and
-    208 at frame 2 (docs/benchmarks.md, desk quality, session 12). Gripper changes are kept at any
-    frame: they are events, not peaks.
+    Why the option: a segment that starts from rest (every desk segment: a subtask begins where the
+    last one settled) has its largest acceleration where the arm sets off, one or two frames in.
+    Under 3DDA's rule that frame is the first keypose, so the sample observed at frame 0 (the state
+    a policy is queried in at the start of every subtask) is trained to move to the commanded pose
+    one or two steps on. On the 200-episode desk set, 307 of 862 segments had their first keypose
+    at frame 1 and 208 at frame 2. "gap" made desk policies' first plans as long as the expert's
+    first move, but not their closed loop better (docs/benchmarks.md, desk quality, session 12),
+    so 3DDA's rule stays the default. Gripper changes are keyposes at any frame: they are events.
     """
     if start not in KEYPOSE_STARTS:
         raise ValueError(f"keypose start must be one of {', '.join(KEYPOSE_STARTS)}, got {start!r}")
