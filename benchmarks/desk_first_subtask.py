@@ -1,6 +1,7 @@
 """Where a desk policy's first subtask goes wrong: its closed-loop path against the expert's waypoints.
 
-For the first subtask of each of the first N CALVIN-protocol chains, the scripted expert runs from
+For the first subtask of each chain that ``el3dd evaluate --chains N`` runs (CALVIN's generator draws
+the N chains as one set, so N = 40 are not the first 40 of N = 100), the scripted expert runs from
 the chain's initial state and its waypoints are noted (the absolute targets it holds for at least
 two steps: the end of every move, and the gripper's open/close holds). Then the policy runs from the
 same state with the same seeds as ``el3dd evaluate`` and its TCP path is compared with them:
@@ -77,6 +78,25 @@ def reached_in_order(tcp: np.ndarray, wps: list[np.ndarray], thr: float) -> int:
     return len(wps)
 
 
+def summarize(rows: list[dict]) -> dict:
+    """Counts and medians over the subtasks' rows (distances in mm)."""
+
+    def median(key):
+        v = [r[key] for r in rows if r[key] is not None]
+        return round(float(np.median(v)), 1) if v else None
+
+    first = np.array([r["first_waypoint_min_mm"] for r in rows if r["first_waypoint_min_mm"] is not None])
+    return {
+        "chains": len(rows), "policy_success": sum(r["policy_success"] for r in rows),
+        "expert_success": sum(r["expert_success"] for r in rows),
+        "median_first_plan_mm": median("first_plan_mm"),
+        "median_expert_first_waypoint_mm": median("expert_first_waypoint_mm"),
+        "median_first_waypoint_min_mm": median("first_waypoint_min_mm"),
+        "first_waypoint_within": {f"{int(1000 * t)}mm": round(float(np.mean(first < 1000 * t)), 3) if len(first) else None
+                                  for t in THRESHOLDS_M},
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", type=Path, required=True, help="A policy folder (e.g. RUN/final_ema).")
@@ -94,8 +114,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     env = DeskEvalEnv()
     policy = PolicyAgent(args.policy, env.cameras)
-    expert = ExpertAgent.__new__(ExpertAgent)  # its check wants the env built; reset() below does that
-    expert.env = env
+    expert = ExpertAgent(env)
     rows = []
     t0 = time.perf_counter()
     try:
@@ -117,20 +136,8 @@ def main() -> None:
     finally:
         env.close()
 
-    def median(key):
-        v = [r[key] for r in rows if r[key] is not None]
-        return round(float(np.median(v)), 1) if v else None
-
-    first = [r["first_waypoint_min_mm"] for r in rows if r["first_waypoint_min_mm"] is not None]
-    report = {
-        "benchmark": "desk_first_subtask", "policy": str(args.policy), "chains": len(rows),
-        "policy_success": sum(r["policy_success"] for r in rows), "expert_success": sum(r["expert_success"] for r in rows),
-        "median_first_plan_mm": median("first_plan_mm"),
-        "median_expert_first_waypoint_mm": median("expert_first_waypoint_mm"),
-        "median_first_waypoint_min_mm": median("first_waypoint_min_mm"),
-        "first_waypoint_within": {f"{int(1000 * t)}mm": round(float(np.mean(np.array(first) < 1000 * t)), 3) for t in THRESHOLDS_M},
-        "seconds": round(time.perf_counter() - t0, 1), "rows": rows,
-    }
+    report = {"benchmark": "desk_first_subtask", "policy": str(args.policy), **summarize(rows),
+              "seconds": round(time.perf_counter() - t0, 1), "rows": rows}
     emit(report, args.out)
 
 
