@@ -190,11 +190,16 @@ def test_state_targets_are_3dda_and_settings_do_not_mix(processed, tmp_path):
     torch.testing.assert_close(ds[1]["trajectory"], torch.from_numpy(ref["trajectory"]).float())
     with pytest.raises(DataError, match="--targets states"):
         preprocess(src, out, PreprocessConfig(targets="actions"))
-    with pytest.raises(DataError, match="--targets must be"):
-        PreprocessConfig(targets="commands")
+    _rejected(src, tmp_path, "--targets", "commands", targets="commands")
+
+
+def _rejected(src, tmp_path, option: str, value: str, **config) -> None:
+    """A bad setting is refused by the config and by the CLI, in one line and without a traceback."""
+    with pytest.raises(DataError, match=f"{option} must be"):
+        PreprocessConfig(**config)
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "preprocess", str(src), "--out", str(tmp_path / "x"),
-                        "--targets", "commands", "--text-encoders", "none"], capture_output=True, text=True)
-    assert r.returncode == 1 and "--targets must be" in r.stderr and "Traceback" not in r.stderr
+                        option, value, "--text-encoders", "none"], capture_output=True, text=True)
+    assert r.returncode == 1 and f"{option} must be" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_keypose_start_is_recorded_and_settings_do_not_mix(processed, tmp_path):
@@ -224,11 +229,7 @@ def test_keypose_start_is_recorded_and_settings_do_not_mix(processed, tmp_path):
     assert preprocess(src, before, PreprocessConfig())["keypose_start"] == "3dda"
     with pytest.raises(DataError, match="--keypose-start 3dda"):
         preprocess(src, before, PreprocessConfig(keypose_start="gap"))
-    with pytest.raises(DataError, match="--keypose-start must be"):
-        PreprocessConfig(keypose_start="first")
-    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "preprocess", str(src), "--out", str(tmp_path / "x"),
-                        "--keypose-start", "first", "--text-encoders", "none"], capture_output=True, text=True)
-    assert r.returncode == 1 and "--keypose-start must be" in r.stderr and "Traceback" not in r.stderr
+    _rejected(src, tmp_path, "--keypose-start", "first", keypose_start="first")
 
 
 def test_feature_cache(processed, tiny_rn_name):

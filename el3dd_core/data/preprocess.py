@@ -214,7 +214,8 @@ def _meta(split_dir: Path, dst: Path, cfg: PreprocessConfig, summaries: list[dic
     write_json(dst / "instructions.json", instructions)
     return {
         "schema_version": SCHEMA_VERSION, "source": str(split_dir.resolve()), "split": cfg.split,
-        "num_poses": cfg.num_poses, "targets": cfg.targets, "keypose_start": cfg.keypose_start, "segments": len(summaries), "frames": frames,
+        "num_poses": cfg.num_poses, "targets": cfg.targets, "keypose_start": cfg.keypose_start,
+        "segments": len(summaries), "frames": frames,
         "files": [s["file"] for s in summaries], "bad_segments": bad,
         # Relative-to-gripper trajectory bounds padded by 1 cm, as 3DDA pads its CALVIN bounds.
         "position_bounds": {"min": (lo - 0.01).tolist(), "max": (hi + 0.01).tolist()},

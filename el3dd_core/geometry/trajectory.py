@@ -3,9 +3,10 @@
 Keyposes (3DDA's heuristic for CALVIN): local maxima of the end-effector acceleration that lie in
 the top 20 %, at least 5 frames apart; every gripper open/close change and the frame before it;
 and the last frame. ``start="gap"`` also keeps the acceleration peaks at least 5 frames from the
-segment's first frame; ``start="3dda"`` (the default) is 3DDA's rule, which does not. The trajectory from a frame to the next keypose is resampled (cubic spline
-for xyz, slerp for rotation, step for the gripper) to ``num_poses`` points, the first of which
-(the current pose) is dropped.
+segment's first frame; ``start="3dda"`` (the default) is 3DDA's rule, which does not. The
+trajectory from a frame to the next keypose is resampled (cubic spline for xyz, slerp for
+rotation, step for the gripper) to ``num_poses`` points, the first of which (the current pose)
+is dropped.
 """
 
 from __future__ import annotations
