@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from el3dd_core.policy.configuration import preset
 from report import emit
 
 
@@ -54,6 +55,8 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=1,
                     help="Plans sampled per planning step, the medoid executed (el3dd evaluate --candidates); the "
                          "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
+    ap.add_argument("--backbone", default=None, choices=("cnn", "patch"),
+                    help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
@@ -72,7 +75,7 @@ def main() -> None:
                                   "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
                                   "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
                                   "--observations", args.observations]
-                                 + extra + resume)
+                                 + (["--backbone", args.backbone] if args.backbone else []) + extra + resume)
     _run_all(train, env)
     trained = time.time()
     suffix = f"-k{args.candidates}" if args.candidates > 1 else ""
@@ -91,7 +94,7 @@ def main() -> None:
               "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
-              "candidates": args.candidates, "chains": args.chains, "bound_chains": bounds,
+              "candidates": args.candidates, "backbone": args.backbone or preset("desk-cpu").backbone, "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]

@@ -1,9 +1,10 @@
 """Where a desk-cpu EL3DD training step's time goes, on a real preprocessed dataset: reading the
 batch (from disk, and from the memory cache) and the step itself (forward, backward, AdamW), per
-sample, at several batch sizes. Random weights (the cost does not depend on them), one thread by
-default: the desk quality benchmark trains two policies at once, one thread each.
+sample, at several batch sizes, for each image backbone (``--backbones cnn,patch``). Random
+weights (the cost does not depend on them), one thread by default: the desk quality benchmark
+trains two policies at once, one thread each.
 
-    python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8,32 --out benchmarks/results/desk_train_step.json
+    python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8,32 --backbones cnn,patch --out benchmarks/results/desk_train_step.json
 
 The memory-cache rows read the same samples twice and time the second pass, so they show a
 cache that holds the whole set; the disk rows first open every file and read its small arrays,
@@ -45,21 +46,25 @@ def main() -> None:
     disk = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,)), files=files)
     ram = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,), memory_cache_gb=64), files=files)
     key = f"text_{sbert}"
-    cfg = preset("desk-cpu")
-    first = disk[0]
-    cfg.text_dim = cfg.sbert_dim = int(first[key].shape[-1])
-    cfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
-    cfg.diffusion, cfg.vae = "latent", VAEConfig(num_poses=cfg.num_poses).to_dict()
-    torch.manual_seed(0)
-    model = DiffuserActor(cfg).train()
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-4)
+    backbones = args.backbones.split(",")
+    models, opts = {}, {}
+    for name in backbones:  # the same batches time every backbone, interleaved: a fair same-run comparison
+        cfg = preset("desk-cpu")
+        cfg.backbone = name
+        cfg.text_dim = cfg.sbert_dim = int(disk[0][key].shape[-1])
+        cfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
+        cfg.diffusion, cfg.vae = "latent", VAEConfig(num_poses=cfg.num_poses).to_dict()
+        cfg.__post_init__()
+        torch.manual_seed(0)
+        models[name] = DiffuserActor(cfg).train()
+        opts[name] = torch.optim.AdamW([p for p in models[name].parameters() if p.requires_grad], lr=3e-4)
     for fi in range(len(disk.files)):  # open every file once, as a long run has
         disk._file(fi)
     g = torch.Generator().manual_seed(0)
     report = {"benchmark": "desk_train_step", "data": str(args.data), "threads": args.threads,
-              "preset": "desk-cpu", "diffusion": "latent + sbert", "samples": len(disk), "batches": {}}
+              "preset": "desk-cpu", "diffusion": "latent + sbert", "samples": len(disk), "backbones": {}}
     for b in (int(x) for x in args.batches.split(",")):
-        load_disk, load_ram, step = [], [], []
+        load_disk, load_ram, step = [], [], {name: [] for name in backbones}
         for r in range(args.repeats + 1):
             idx = torch.randint(0, len(disk), (b,), generator=g)
             t = time.perf_counter()
@@ -69,20 +74,24 @@ def main() -> None:
             t = time.perf_counter()
             _collate(ram, idx)
             t_ram = time.perf_counter() - t
-            t = time.perf_counter()
-            out = model(batch, key, model.draw_noise(b, g), key)
-            opt.zero_grad(set_to_none=True)
-            out["loss"].backward()
-            opt.step()
-            t_step = time.perf_counter() - t
-            if r:  # the first round warms up
-                load_disk.append(t_disk), load_ram.append(t_ram), step.append(t_step)
+            noise = models[backbones[0]].draw_noise(b, g)
+            for name in backbones:
+                t = time.perf_counter()
+                out = models[name](batch, key, noise, key)
+                opts[name].zero_grad(set_to_none=True)
+                out["loss"].backward()
+                opts[name].step()
+                if r:  # the first round warms up
+                    step[name].append(time.perf_counter() - t)
+            if r:
+                load_disk.append(t_disk), load_ram.append(t_ram)
         ms = lambda xs: round(1000 * float(np.median(xs)) / b, 2)  # noqa: E731
-        row = {"load_disk_ms_per_sample": ms(load_disk), "load_memory_ms_per_sample": ms(load_ram),
-               "step_ms_per_sample": ms(step)}
-        row["samples_per_s_disk"] = round(1000 / (row["load_disk_ms_per_sample"] + row["step_ms_per_sample"]), 1)
-        row["samples_per_s_memory"] = round(1000 / (row["load_memory_ms_per_sample"] + row["step_ms_per_sample"]), 1)
-        report["batches"][str(b)] = row
+        for name in backbones:
+            row = {"load_disk_ms_per_sample": ms(load_disk), "load_memory_ms_per_sample": ms(load_ram),
+                   "step_ms_per_sample": ms(step[name])}
+            row["samples_per_s_disk"] = round(1000 / (row["load_disk_ms_per_sample"] + row["step_ms_per_sample"]), 1)
+            row["samples_per_s_memory"] = round(1000 / (row["load_memory_ms_per_sample"] + row["step_ms_per_sample"]), 1)
+            report["backbones"].setdefault(name, {})[str(b)] = row
     emit(report, args.out)
 
 

@@ -171,8 +171,11 @@ def train_ldm(
                                      help="Training observations: keyposes (3DDA), frames (every frame, to its next keypose) or mixed (half interval starts, half any frame)."),
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
+    backbone: str = typer.Option(None, "--backbone",
+                                 help="Image backbone: cnn or patch (trained from scratch), clip_rn50 (frozen CLIP trunk + FPN); "
+                                      "lseg comes with --components lseg; default: the preset's."),
     token_stride: int = typer.Option(None, "--token-stride",
-                                     help="Pixels per scene token: 8 (3DDA) or 4 (cnn backbone only); default: the preset's."),
+                                     help="Pixels per scene token: 8 (3DDA) or 4 (cnn and patch backbones only); default: the preset's."),
     fps_factor: int = typer.Option(None, "--fps-factor",
                                    help="Farthest point sampling keeps ceil(tokens / this); default: the preset's."),
     rotary_scale: float = typer.Option(None, "--rotary-scale",
@@ -210,6 +213,11 @@ def train_ldm(
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:
             pcfg.proprio = proprio
+        if backbone is not None:
+            if backbone == "lseg" or "lseg" in comps:
+                raise ValueError(f"--backbone {backbone} with --components {components}: the lseg backbone is the lseg "
+                                 "component (give --components lseg and no --backbone)")
+            pcfg.backbone = backbone
         if token_stride is not None:
             pcfg.token_stride = token_stride
         if fps_factor is not None:

@@ -177,10 +177,45 @@ def test_stride_four_tokens_cover_the_image_four_times_as_densely():
     a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
     torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
     assert torch.isfinite(DiffuserActor(_tiny(token_stride=4)).compute_loss(batch, "text")["loss"])
-    with pytest.raises(ValueError, match="needs the 'cnn' backbone"):
+    with pytest.raises(ValueError, match="needs the .cnn. or .patch. backbone"):
         _tiny(backbone="clip_rn50", token_stride=4)
     with pytest.raises(ValueError, match="token_stride must be 4 or 8"):
         _tiny(token_stride=2)
+
+
+def test_patch_backbone_embeds_each_patch_of_pixels_on_its_own():
+    """backbone "patch": one token per stride x stride patch, whose features depend on that patch's
+    pixels alone (a ViT stem, no receptive field across patches); translation invariant like the
+    rest of the model; trains from pixels only; saves and loads."""
+    torch.manual_seed(0)
+    for stride, per_camera in ((8, 16), (4, 64)):
+        m = DiffuserActor(_tiny(backbone="patch", token_stride=stride)).eval()
+        assert m.cfg.tokens_per_camera == per_camera
+        rgb = torch.rand(2, 3, 32, 32)
+        poked = rgb.clone()
+        poked[:, :, :stride, stride : 2 * stride] = 1 - poked[:, :, :stride, stride : 2 * stride]  # row 0, column 1
+        a, b = (m.encoder.image_features(x, None) for x in (rgb, poked))
+        changed = (a - b).abs().amax(dim=(0, 1)) > 1e-6  # (h, w)
+        assert changed[0, 1] and changed.sum() == 1
+    m = DiffuserActor(_tiny(backbone="patch")).eval()
+    a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
+    torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="the patch backbone trains from pixels"):
+        m.encoder.image_features(None, {"res3": torch.zeros(1)})
+    assert torch.isfinite(m.train().compute_loss(_batch(), "text", torch.Generator().manual_seed(0))["loss"])
+    with pytest.raises(ValueError, match="backbone must be one of"):
+        _tiny(backbone="vit")
+
+
+def test_patch_backbone_round_trips_through_a_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(backbone="patch")).eval()
+    m.save_pretrained(tmp_path / "p")
+    back = DiffuserActor.from_pretrained(tmp_path / "p")
+    assert back.cfg.backbone == "patch"
+    a, b = _predict(m, _batch()), _predict(back, _batch())
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
 
 
 def test_rotary_scale_multiplies_the_frequencies_and_keeps_translation_invariance():

@@ -96,6 +96,9 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
                                           (["--memory-cache-gb", "-1"], "memory_cache_gb must be"),
                                           (["--rotary-scale", "0"], "rotary_scale must be"),
                                           (["--token-stride", "2"], "token_stride must be"),
+                                          (["--backbone", "vit"], "backbone must be one of"),
+                                          (["--backbone", "lseg"], "the lseg backbone is the lseg component"),
+                                          (["--backbone", "clip_rn50", "--token-stride", "4"], "needs the 'cnn' or 'patch'"),
                                           (["--fps-factor", "0"], "fps_factor must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],

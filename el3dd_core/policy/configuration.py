@@ -10,6 +10,7 @@ from el3dd_core.diffusion.scheduler import SchedulerConfig
 
 # 3DDA's CALVIN bounds for relative-to-gripper xyz (union of scenes A-D, +-0.01 m).
 CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
+BACKBONES = ("clip_rn50", "lseg", "cnn", "patch")
 
 
 @dataclass
@@ -18,13 +19,15 @@ class PolicyConfig:
 
     backbone: "clip_rn50" (frozen CLIP ResNet trunk + trainable FPN, stride-8 level), "lseg"
         (EL3DD: frozen LSeg per-pixel features average-pooled to the stride-8 grid, then a
-        trainable 1x1 projection) or "cnn" (a small trainable CNN for training from scratch).
+        trainable 1x1 projection), "cnn" (a small trainable CNN for training from scratch) or
+        "patch" (a trainable linear embedding of each token's patch of pixels plus an MLP, a ViT
+        stem: about 1 % of the CNN's cost, for training from scratch on a CPU).
     backbone_model / backbone_weights: open_clip name and weights ("openai", a file, or "random");
         for "lseg" the weights are the LSeg checkpoint file (demo_e200.ckpt) or "random".
     lseg_size: "full" (the released checkpoint's sizes) or "tiny" (tests, laptops).
     image_size: square input side after the crop (160 = CALVIN's 200 cropped to 20:180).
     token_stride: pixels per scene token along each image axis. 8 is 3DDA's stride-8 grid (the
-        only choice for the pretrained backbones); the "cnn" backbone also offers 4. Why: a token's
+        only choice for the pretrained backbones); the "cnn" and "patch" backbones also offer 4. Why: a token's
         xyz is the point at its patch's centre, and at 96 px a desk block covers less than one
         stride-8 patch of the static camera (about 8 cm of table), so a from-scratch policy must
         read where the block sits inside the patch from the features; stride 4 gives 4x the tokens,
@@ -106,8 +109,8 @@ class PolicyConfig:
         if isinstance(self.latent_scheduler, dict):
             self.latent_scheduler = SchedulerConfig(**self.latent_scheduler)
         self.position_bounds = tuple(tuple(float(v) for v in b) for b in self.position_bounds)
-        if self.backbone not in ("clip_rn50", "cnn", "lseg"):
-            raise ValueError(f"backbone must be 'clip_rn50', 'lseg' or 'cnn', got {self.backbone!r}")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {', '.join(map(repr, BACKBONES))}, got {self.backbone!r}")
         if self.lseg_size not in ("full", "tiny"):
             raise ValueError(f"lseg_size must be 'full' or 'tiny', got {self.lseg_size!r}")
         if self.backbone == "lseg" and self.image_size % 32:
@@ -118,8 +121,9 @@ class PolicyConfig:
             raise ValueError(f"embedding_dim {self.embedding_dim} must be divisible by 6 (3D rotary encoding)")
         if self.token_stride not in (4, 8):
             raise ValueError(f"token_stride must be 4 or 8, got {self.token_stride}")
-        if self.token_stride != 8 and self.backbone != "cnn":
-            raise ValueError(f"token_stride {self.token_stride} needs the 'cnn' backbone ({self.backbone!r} gives stride-8 tokens)")
+        if self.token_stride != 8 and self.backbone not in ("cnn", "patch"):
+            raise ValueError(f"token_stride {self.token_stride} needs the 'cnn' or 'patch' backbone "
+                             f"({self.backbone!r} gives stride-8 tokens)")
         if self.image_size % 8:
             raise ValueError(f"image_size {self.image_size} must be a multiple of 8 (stride-8 tokens)")
         if self.num_self_attn_layers < 1 or self.fps_factor < 1:

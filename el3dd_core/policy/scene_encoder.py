@@ -1,7 +1,8 @@
 """Scene encoder: images -> stride-8 feature tokens lifted to 3D, plus projected language tokens.
 
 CLIP ResNet backbone: frozen trunk, trainable FPN whose stride-8 output (res3, fed top-down by
-res4 and res5) gives the tokens. The CNN backbone is a small trainable stride-8 (or stride-4) network. Each
+res4 and res5) gives the tokens. The CNN backbone is a small trainable stride-8 (or stride-4) network; the patch backbone embeds
+each patch of raw pixels linearly (a ViT stem) and needs no convolution stack. Each
 token's position is the camera's world point cloud bilinearly downsampled to the token grid.
 """
 
@@ -48,6 +49,29 @@ class SmallCNN(nn.Module):
         return self.net(rgb * 2 - 1)
 
 
+class PatchEmbedding(nn.Module):
+    """Each ``stride`` x ``stride`` patch of raw pixels embedded linearly (a ViT stem), then a two-layer per-token MLP.
+
+    Why, for training from scratch on a CPU: the five convolutions of ``SmallCNN`` are about 60 % of a
+    desk-cpu training step (their FLOPs run near the matmul peak, so no kernel makes them much
+    cheaper), and what the desk tasks need from a token is mostly its colour and where inside the
+    patch it sits, which a linear map of the patch's pixels holds; where the token is in 3D comes
+    from the point cloud, not from the features. This costs about 1 % of the CNN's FLOPs.
+    """
+
+    def __init__(self, dim: int, stride: int):
+        super().__init__()
+        self.stride = stride
+        self.proj = nn.Linear(3 * stride * stride, dim)
+        self.mlp = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, dim, H / stride, W / stride)."""
+        patches = F.pixel_unshuffle(rgb * 2 - 1, self.stride)  # (B, 3 s^2, h, w): a reshape, no copy of work
+        x = self.proj(patches.permute(0, 2, 3, 1))
+        return (x + self.mlp(x)).permute(0, 3, 1, 2)
+
+
 class SceneEncoder(nn.Module):
     def __init__(self, cfg: PolicyConfig, load_backbone_weights: bool = True):
         super().__init__()
@@ -65,6 +89,8 @@ class SceneEncoder(nn.Module):
             weights = cfg.backbone_weights if load_backbone_weights and cfg.backbone_weights != "random" else None
             self.trunk = LSegTrunk(weights, cfg.lseg_size)
             self.lseg_proj = nn.Conv2d(self.trunk.channels["lseg"], d, 1)
+        elif cfg.backbone == "patch":
+            self.patch = PatchEmbedding(d, cfg.token_stride)
         else:
             self.cnn = SmallCNN(cfg.cnn_width, d, cfg.token_stride)
         concat = cfg.sbert_dim if cfg.sbert_combine == "concat" else 0
@@ -83,8 +109,8 @@ class SceneEncoder(nn.Module):
             feats = features if features is not None else self.trunk(rgb)
             return self.lseg_proj(feats["lseg"])
         if rgb is None:
-            raise ValueError("the cnn backbone trains from pixels: cached features cannot be used")
-        return self.cnn(rgb)
+            raise ValueError(f"the {self.cfg.backbone} backbone trains from pixels: cached features cannot be used")
+        return self.patch(rgb) if self.cfg.backbone == "patch" else self.cnn(rgb)
 
     def language(self, text, text_mask=None, sbert=None):
         """Language tokens (B, L', D) and their mask, with the S-BERT vector combined if configured."""
