@@ -35,6 +35,7 @@ def main() -> None:
     ap.add_argument("--batches", default="8,32", help="Comma list of batch sizes.")
     ap.add_argument("--repeats", type=int, default=7, help="Timed steps per batch size (median reported).")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--backbones", default="cnn,patch", help="Comma list of desk-cpu image backbones to time.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
