@@ -94,7 +94,8 @@ def main() -> None:
               "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
-              "candidates": args.candidates, "backbone": args.backbone or preset("desk-cpu").backbone, "chains": args.chains, "bound_chains": bounds,
+              "candidates": args.candidates, "backbone": args.backbone or preset("desk-cpu").backbone,
+              "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]

@@ -4,7 +4,8 @@ sample, at several batch sizes, for each image backbone (``--backbones cnn,patch
 weights (the cost does not depend on them), one thread by default: the desk quality benchmark
 trains two policies at once, one thread each.
 
-    python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8,32 --backbones cnn,patch --out benchmarks/results/desk_train_step.json
+    python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8,32 --backbones cnn,patch \
+        --out benchmarks/results/desk_train_step_backbones.json
 
 The memory-cache rows read the same samples twice and time the second pass, so they show a
 cache that holds the whole set; the disk rows first open every file and read its small arrays,
@@ -90,8 +91,9 @@ def main() -> None:
         for name in backbones:
             row = {"load_disk_ms_per_sample": ms(load_disk), "load_memory_ms_per_sample": ms(load_ram),
                    "step_ms_per_sample": ms(step[name])}
-            row["samples_per_s_disk"] = round(1000 / (row["load_disk_ms_per_sample"] + row["step_ms_per_sample"]), 1)
-            row["samples_per_s_memory"] = round(1000 / (row["load_memory_ms_per_sample"] + row["step_ms_per_sample"]), 1)
+            for src in ("disk", "memory"):
+                per_sample = row[f"load_{src}_ms_per_sample"] + row["step_ms_per_sample"]
+                row[f"samples_per_s_{src}"] = round(1000 / per_sample, 1)
             report["backbones"].setdefault(name, {})[str(b)] = row
     emit(report, args.out)
 

@@ -172,8 +172,8 @@ def train_ldm(
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
     backbone: str = typer.Option(None, "--backbone",
-                                 help="Image backbone: cnn or patch (trained from scratch), clip_rn50 (frozen CLIP trunk + FPN); "
-                                      "lseg comes with --components lseg; default: the preset's."),
+                                 help="Image backbone: cnn or patch (trained from scratch), clip_rn50 (frozen CLIP "
+                                      "trunk + FPN); lseg comes with --components lseg; default: the preset's."),
     token_stride: int = typer.Option(None, "--token-stride",
                                      help="Pixels per scene token: 8 (3DDA) or 4 (cnn and patch backbones only); default: the preset's."),
     fps_factor: int = typer.Option(None, "--fps-factor",

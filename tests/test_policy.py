@@ -153,7 +153,7 @@ def test_clip_backbone_with_random_tiny_resnet(tiny_rn_name):
 
 def test_presets_and_bad_config():
     assert preset("3dda-calvin").embedding_dim == 192 and preset("3dda-calvin").tokens_per_camera == 400
-    assert preset("desk-cpu").backbone == "cnn" and preset("desk-cpu").rotary_scale == 300.0
+    assert preset("desk-cpu").backbone == "patch" and preset("desk-cpu").rotary_scale == 300.0
     assert preset("3dda-calvin").rotary_scale == 1.0 and preset("3dda-calvin").token_stride == 8
     with pytest.raises(ValueError, match="unknown preset"):
         preset("huge")

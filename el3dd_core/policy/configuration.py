@@ -1,4 +1,8 @@
-"""Typed policy configuration with presets (``3dda-calvin``: the reference sizes; ``desk-cpu``: small)."""
+"""Typed policy configuration with presets (``3dda-calvin``: the reference sizes; ``desk-cpu``: small).
+
+``desk-cpu`` has used the ``patch`` backbone since session 13 (the ``cnn`` one before: ``--backbone cnn``
+reproduces the earlier desk runs); docs/policy.md says why.
+"""
 
 from __future__ import annotations
 
@@ -181,7 +185,7 @@ class PolicyConfig:
 PRESETS = {
     "3dda-calvin": lambda: PolicyConfig(),
     "desk-cpu": lambda: PolicyConfig(
-        embedding_dim=96, num_heads=4, backbone="cnn", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
+        embedding_dim=96, num_heads=4, backbone="patch", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
         num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0,
     ),
