@@ -31,11 +31,11 @@ class PolicyConfig:
     lseg_size: "full" (the released checkpoint's sizes) or "tiny" (tests, laptops).
     image_size: square input side after the crop (160 = CALVIN's 200 cropped to 20:180).
     token_stride: pixels per scene token along each image axis. 8 is 3DDA's stride-8 grid (the
-        only choice for the pretrained backbones); the "cnn" and "patch" backbones also offer 4. Why: a token's
-        xyz is the point at its patch's centre, and at 96 px a desk block covers less than one
-        stride-8 patch of the static camera (about 8 cm of table), so a from-scratch policy must
-        read where the block sits inside the patch from the features; stride 4 gives 4x the tokens,
-        each with a 4x smaller patch.
+        only choice for the pretrained backbones); the "cnn" and "patch" backbones also offer 4.
+        Why: a token's xyz is the point at its patch's centre, and at 96 px a desk block covers
+        less than one stride-8 patch of the static camera (about 8 cm of table), so a from-scratch
+        policy must read where the block sits inside the patch from the features; stride 4 gives 4x
+        the tokens, each with a 4x smaller patch.
     fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
     position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
     rotary_scale: every frequency of the 3D rotary encoding is multiplied by this (3DDA: 1). Why:

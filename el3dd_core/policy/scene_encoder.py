@@ -1,9 +1,10 @@
 """Scene encoder: images -> stride-8 feature tokens lifted to 3D, plus projected language tokens.
 
 CLIP ResNet backbone: frozen trunk, trainable FPN whose stride-8 output (res3, fed top-down by
-res4 and res5) gives the tokens. The CNN backbone is a small trainable stride-8 (or stride-4) network; the patch backbone embeds
-each patch of raw pixels linearly (a ViT stem) and needs no convolution stack. Each
-token's position is the camera's world point cloud bilinearly downsampled to the token grid.
+res4 and res5) gives the tokens. The CNN backbone is a small trainable stride-8 (or stride-4)
+network; the patch backbone embeds each patch of raw pixels linearly (a ViT stem) and needs no
+convolution stack. Each token's position is the camera's world point cloud bilinearly downsampled
+to the token grid.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ class SmallCNN(nn.Module):
 
 
 class PatchEmbedding(nn.Module):
-    """Each ``stride`` x ``stride`` patch of raw pixels embedded linearly (a ViT stem), then a two-layer per-token MLP.
+    """Each ``stride`` x ``stride`` patch of raw pixels embedded linearly (a ViT stem), then a
+    two-layer per-token MLP with a residual.
 
     Why, for training from scratch on a CPU: the five convolutions of ``SmallCNN`` are about 60 % of a
     desk-cpu training step (their FLOPs run near the matmul peak, so no kernel makes them much
@@ -67,7 +69,7 @@ class PatchEmbedding(nn.Module):
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, dim, H / stride, W / stride)."""
-        patches = F.pixel_unshuffle(rgb * 2 - 1, self.stride)  # (B, 3 s^2, h, w): a reshape, no copy of work
+        patches = F.pixel_unshuffle(rgb * 2 - 1, self.stride)  # (B, 3 s^2, h, w): pixels rearranged, no arithmetic
         x = self.proj(patches.permute(0, 2, 3, 1))
         return (x + self.mlp(x)).permute(0, 3, 1, 2)
 
