@@ -57,6 +57,8 @@ def main() -> None:
                          "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
     ap.add_argument("--backbone", default=None, choices=("cnn", "patch"),
                     help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
+    ap.add_argument("--value-position", default=None, choices=("none", "relative"),
+                    help="Both policies' value_position (default: the desk-cpu preset's).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
@@ -75,7 +77,9 @@ def main() -> None:
                                   "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
                                   "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
                                   "--observations", args.observations]
-                                 + (["--backbone", args.backbone] if args.backbone else []) + extra + resume)
+                                 + (["--backbone", args.backbone] if args.backbone else [])
+                                 + (["--value-position", args.value_position] if args.value_position else [])
+                                 + extra + resume)
     _run_all(train, env)
     trained = time.time()
     suffix = f"-k{args.candidates}" if args.candidates > 1 else ""
@@ -95,6 +99,7 @@ def main() -> None:
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "backbone": args.backbone or preset("desk-cpu").backbone,
+              "value_position": args.value_position or preset("desk-cpu").value_position,
               "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())

@@ -180,6 +180,9 @@ def train_ldm(
                                    help="Farthest point sampling keeps ceil(tokens / this); default: the preset's."),
     rotary_scale: float = typer.Option(None, "--rotary-scale",
                                        help="Multiply the 3D rotary frequencies by this (3DDA: 1); default: the preset's."),
+    value_position: str = typer.Option(None, "--value-position",
+                                       help="none (3DDA) or relative (attention also reads where its keys are, "
+                                            "relative to the query); default: the preset's."),
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
                                           help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
@@ -224,6 +227,8 @@ def train_ldm(
             pcfg.fps_factor = fps_factor
         if rotary_scale is not None:
             pcfg.rotary_scale = rotary_scale
+        if value_position is not None:
+            pcfg.value_position = value_position
         if "lseg" in comps:
             pcfg.backbone, pcfg.lseg_size = "lseg", lseg_size
         if backbone_weights is not None:

@@ -273,21 +273,21 @@ def test_cached_context_keys_values_change_nothing():
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
 
 
-@pytest.mark.parametrize("branch_layers", [1, 2])
-def test_last_branch_layer_computing_only_trajectory_tokens_is_exact(monkeypatch, branch_layers):
+@pytest.mark.parametrize("branch_layers,value_position", [(1, "none"), (2, "none"), (2, "relative")])
+def test_last_branch_layer_computing_only_trajectory_tokens_is_exact(monkeypatch, branch_layers, value_position):
     """The branches' last layer returns only the trajectory tokens (the FPS tokens still serve as
     keys and values): the plan equals the one from running every token through every layer."""
     from el3dd_core.policy.denoiser import TrajectoryDenoiser
 
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny(num_branch_layers=branch_layers)).eval()
+    m = DiffuserActor(_tiny(num_branch_layers=branch_layers, value_position=value_position)).eval()
     for p in m.parameters():  # AdaLN starts at zero: perturb it so that every path matters
         p.data.add_(torch.randn_like(p) * 0.05)
     fast = _predict(m, _batch())
 
-    def every_token(layers, feats, signal, rots, p):
+    def every_token(layers, feats, signal, rots, poss, p):
         for layer in layers:
-            feats = layer(feats, signal=signal, x_rot=rots)
+            feats = layer(feats, signal=signal, x_rot=rots, x_pos=poss)
         return feats[:, :p]
 
     monkeypatch.setattr(TrajectoryDenoiser, "_branch", staticmethod(every_token))
@@ -320,3 +320,79 @@ def test_candidates_return_the_medoid_of_the_samples_of_each_observation():
     assert not torch.equal(every["xyz"][0], every["xyz"][1]) and picks != [0, 0]  # not just the first draw
     with pytest.raises(ValueError, match="candidates must be >= 1"):
         m.sample(inp, candidates=0)
+
+
+def test_value_position_attention_returns_where_its_keys_are_relative_to_the_query():
+    """With identical keys (uniform weights) and no rotary terms, plain attention cannot see where the
+    keys are; value-position attention returns their mean position minus the query's, per head."""
+    from el3dd_core.policy.layers import VALUE_POSITION_SCALE, Attention
+
+    torch.manual_seed(0)
+    q, ctx = torch.randn(2, 3, 12), torch.randn(2, 1, 12).expand(2, 5, 12)  # five identical context tokens
+    q_pos, k_pos = torch.rand(2, 3, 3), torch.rand(2, 5, 3)
+    moved = k_pos.clone()
+    moved[:, 0] += 0.3
+    plain = Attention(12, 2)
+    assert torch.allclose(plain(q, ctx, ctx, q_pos=q_pos, k_pos=k_pos), plain(q, ctx, ctx, q_pos=q_pos, k_pos=moved))
+    att = Attention(12, 2, value_position=True)
+    got = att(q, ctx, ctx, q_pos=q_pos, k_pos=k_pos)
+    assert not torch.allclose(got, att(q, ctx, ctx, q_pos=q_pos, k_pos=moved), atol=1e-4)
+    v = att.v(ctx[:, :1]).reshape(2, 1, 2, 6).expand(2, 3, 2, 6)  # uniform weights over equal values
+    rel = ((k_pos.mean(1, keepdim=True) - q_pos) * VALUE_POSITION_SCALE)[:, :, None].expand(2, 3, 2, 3)
+    torch.testing.assert_close(got, att.o(torch.cat([v, rel], -1).flatten(2)), atol=1e-5, rtol=1e-5)
+    shift = torch.tensor([0.2, -0.1, 0.05])  # translating queries and keys together changes nothing
+    torch.testing.assert_close(got, att(q, ctx, ctx, q_pos=q_pos + shift, k_pos=k_pos + shift), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="needs the keys' xyz"):
+        att(q, ctx, ctx, q_pos=q_pos)
+    with pytest.raises(ValueError, match="value_position must be"):
+        _tiny(value_position="absolute")
+
+
+def test_value_position_attention_learns_to_point_at_a_marked_token():
+    """What the option is for: one query must output where the one marked token (of 16 at random
+    places) is. Rotary terms alone leave it near guessing; read from the values, it learns the offset."""
+    from el3dd_core.policy.layers import Attention, RotaryPositionEncoding3D
+
+    def final_error(value_position: bool) -> float:
+        torch.manual_seed(0)
+        att, head = Attention(24, 4, value_position), torch.nn.Linear(24, 3)
+        rot = RotaryPositionEncoding3D(24, 3.0)
+        mark = torch.nn.Parameter(torch.randn(24))
+        opt = torch.optim.Adam([*att.parameters(), *head.parameters(), mark], lr=3e-3)
+        g = torch.Generator().manual_seed(1)
+        for step in range(301):
+            pos = torch.rand(64, 16, 3, generator=g) * 2 - 1
+            which = torch.randint(0, 16, (64,), generator=g)
+            feats = torch.zeros(64, 16, 24)
+            feats[torch.arange(64), which] = mark
+            q_pos = torch.zeros(64, 1, 3)
+            out = head(att(torch.ones(64, 1, 24), feats, feats, rot(q_pos), rot(pos), q_pos=q_pos, k_pos=pos))[:, 0]
+            err = (out - pos[torch.arange(64), which]).norm(dim=-1).mean()
+            opt.zero_grad()
+            err.backward()
+            opt.step()
+        return float(err.detach())
+
+    pointer, plain = final_error(True), final_error(False)
+    assert pointer < 0.1 and plain > 3 * pointer, (pointer, plain)
+
+
+def test_value_position_policies_are_translation_invariant_and_round_trip(tmp_path):
+    from el3dd_core.vae.configuration import VAEConfig
+
+    vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict()
+    for cfg in (_tiny(value_position="relative"), _tiny(value_position="relative", diffusion="latent", vae=vae)):
+        torch.manual_seed(0)
+        m = DiffuserActor(cfg).eval()
+        for p in m.parameters():  # AdaLN starts at zero: perturb it so that every path matters
+            p.data.add_(torch.randn_like(p) * 0.05)
+        a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
+        torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
+        m.save_pretrained(tmp_path / cfg.diffusion)
+        back = DiffuserActor.from_pretrained(tmp_path / cfg.diffusion)
+        assert back.cfg.value_position == "relative"
+        for k, v in _predict(back, _batch()).items():
+            torch.testing.assert_close(v, a[k])
+        torch.manual_seed(0)
+        plain = DiffuserActor(PolicyConfig.from_dict({**cfg.to_dict(), "value_position": "none"}))
+        assert sum(p.numel() for p in plain.parameters()) < sum(p.numel() for p in m.parameters())

@@ -99,6 +99,7 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
                                           (["--backbone", "vit"], "backbone must be one of"),
                                           (["--backbone", "lseg"], "the lseg backbone is the lseg component"),
                                           (["--backbone", "clip_rn50", "--token-stride", "4"], "needs the 'cnn' or 'patch'"),
+                                          (["--value-position", "absolute"], "value_position must be"),
                                           (["--fps-factor", "0"], "fps_factor must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],

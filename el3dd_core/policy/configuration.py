@@ -66,6 +66,13 @@ class PolicyConfig:
         were metres off), so the denoiser predicts the clean latent. Latents have unit variance,
         not a [-1, 1] range, so nothing is clipped. Configs saved before this field existed load
         with the position schedule (unclipped), as they were trained.
+    value_position: "none" (3DDA: positions enter attention through the rotary terms on queries and
+        keys only) or "relative" (the denoiser's attention over tokens with xyz also returns, per
+        head, the attention-weighted mean key position relative to the query: a soft pointer; see
+        ``layers.Attention``). Why: with rotary terms alone, what a query reads holds no position,
+        so a small model must decode where a block is from the pattern of a few heads' weights,
+        while a grasp needs it within about a centimetre. Configs saved before the field existed
+        load as "none", as they were trained.
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -103,6 +110,7 @@ class PolicyConfig:
     latent_scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(
         beta_schedule="squaredcos_cap_v2", prediction_type="sample", clip_sample_range=None))
     latent_position: str = "gripper"
+    value_position: str = "none"
     proprio: str = "position"
 
     def __post_init__(self):
@@ -147,6 +155,8 @@ class PolicyConfig:
             raise ValueError("latent diffusion needs the VAE's config (and action diffusion none)")
         if self.latent_position not in ("gripper", "center"):
             raise ValueError(f"latent_position must be 'gripper' or 'center', got {self.latent_position!r}")
+        if self.value_position not in ("none", "relative"):
+            raise ValueError(f"value_position must be 'none' or 'relative', got {self.value_position!r}")
         if self.proprio not in ("position", "pose"):
             raise ValueError(f"proprio must be 'position' or 'pose', got {self.proprio!r}")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:

@@ -50,36 +50,67 @@ class AdaLN(nn.Module):
         return x * (1 + scale) + shift
 
 
-class Attention(nn.Module):
-    """Multi-head attention through scaled_dot_product_attention, rotary applied before the head split."""
+# Relative positions read out of the values are in normalised units (about half a metre on the
+# desk); this factor makes one unit of the read-out a few centimetres, the scale a grasp needs.
+VALUE_POSITION_SCALE = 10.0
 
-    def __init__(self, dim: int, heads: int):
+
+class Attention(nn.Module):
+    """Multi-head attention through scaled_dot_product_attention, rotary applied before the head split.
+
+    ``value_position=True`` also reads where the attended keys are: each head's values carry the
+    keys' xyz, so each head returns its attention-weighted mean key position, from which the query's
+    own xyz is subtracted, and the output projection sees that relative position beside the head's
+    features. Why: rotary terms act on the attention weights only, so a query can tell *that* it
+    attends a block, but the values it reads hold no *where*; a small model then has to decode
+    positions from the pattern of a few heads' weights. Here, a head that attends one block's tokens
+    reads the block's offset from the query directly (a soft pointer, exact to the tokens' points).
+    It is Point Transformer's relative position term in the values, kept linear in the offset, so that
+    the sum over keys is one extra 3-vector per head and the attention still runs as one fused call.
+    Translation invariant, like the rotary terms.
+    """
+
+    def __init__(self, dim: int, heads: int, value_position: bool = False):
         super().__init__()
         self.heads = heads
+        self.value_position = value_position
         # No key bias: softmax is invariant to it, so its gradient is pure rounding noise.
-        self.q, self.v, self.o = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.q, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.o = nn.Linear(dim + (3 * heads if value_position else 0), dim)
         self.k = nn.Linear(dim, dim, bias=False)
 
-    def project_kv(self, context, k_rot=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Keys and values of a context, head-split: computed once when the context is constant."""
+    def project_kv(self, context, k_rot=None, k_pos=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values of a context, head-split: computed once when the context is constant.
+        With ``value_position`` the values end with the keys' xyz ``k_pos`` (B, N, 3)."""
         k, v = self.k(context), self.v(context)
         if k_rot is not None:
             k = apply_rotary(k, *k_rot)
         b, n, d = k.shape
         h = self.heads
-        return k.reshape(b, n, h, d // h).transpose(1, 2), v.reshape(b, n, h, d // h).transpose(1, 2)
+        k, v = k.reshape(b, n, h, d // h).transpose(1, 2), v.reshape(b, n, h, d // h).transpose(1, 2)
+        if self.value_position:
+            if k_pos is None:
+                raise ValueError("this attention reads key positions: it needs the keys' xyz")
+            v = torch.cat([v, (k_pos * VALUE_POSITION_SCALE)[:, None].expand(b, h, n, 3)], dim=-1)
+        return k, v
 
-    def forward(self, query, key, value, q_rot=None, k_rot=None, key_mask=None, kv=None):
+    def forward(self, query, key, value, q_rot=None, k_rot=None, key_mask=None, kv=None, q_pos=None, k_pos=None):
         q = self.q(query)
         if q_rot is not None:
             q = apply_rotary(q, *q_rot)
         b, nq, d = q.shape
         h = self.heads
-        k, v = kv if kv is not None else self.project_kv(key, k_rot)
+        k, v = kv if kv is not None else self.project_kv(key, k_rot, k_pos)
         q = q.reshape(b, nq, h, d // h).transpose(1, 2)
         mask = None if key_mask is None else key_mask[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.o(out.transpose(1, 2).reshape(b, nq, d))
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, h, nq, d/h [+ 3])
+        if self.value_position:
+            if q_pos is None:
+                raise ValueError("this attention reads key positions relative to the queries: it needs their xyz")
+            feats, mean_pos = out[..., : d // h], out[..., d // h:]
+            rel = mean_pos - (q_pos * VALUE_POSITION_SCALE)[:, None]
+            out = torch.cat([feats, rel], dim=-1)
+        return self.o(out.transpose(1, 2).reshape(b, nq, -1))
 
 
 class AttentionLayer(nn.Module):
@@ -89,22 +120,26 @@ class AttentionLayer(nn.Module):
     they carry no AdaLN parameters, so every parameter gets a gradient (DDP requires it).
     """
 
-    def __init__(self, dim: int, heads: int, conditioned: bool = True):
+    def __init__(self, dim: int, heads: int, conditioned: bool = True, value_position: bool = False):
         super().__init__()
-        self.attn = Attention(dim, heads)
+        self.attn = Attention(dim, heads, value_position)
         self.adaln = AdaLN(dim) if conditioned else None
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None):
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None,
+                x_pos=None, c_pos=None):
         """``queries``: in self-attention, return only the first ``queries`` tokens (all still
-        serve as keys and values): exact, and cheaper when the rest would be discarded."""
+        serve as keys and values): exact, and cheaper when the rest would be discarded.
+        ``x_pos``/``c_pos``: the tokens' xyz, read by value-position attention only."""
         q = x if self.adaln is None else self.adaln(x, signal)
         ctx = q if context is None else context
         c_rot = x_rot if context is None else c_rot
+        c_pos = x_pos if context is None else c_pos
         if queries is not None:
             x, q = x[:, :queries], q[:, :queries]
             x_rot = None if x_rot is None else tuple(r[:, :queries] for r in x_rot)
-        return self.norm(x + self.attn(q, ctx, ctx, x_rot, c_rot, context_mask, kv))
+            x_pos = None if x_pos is None else x_pos[:, :queries]
+        return self.norm(x + self.attn(q, ctx, ctx, x_rot, c_rot, context_mask, kv, x_pos, c_pos))
 
 
 class FeedForwardLayer(nn.Module):
@@ -123,16 +158,17 @@ class FeedForwardLayer(nn.Module):
 class Block(nn.Module):
     """Attention + FFN, the unit every stack of the model is made of."""
 
-    def __init__(self, dim: int, heads: int, conditioned: bool = True):
+    def __init__(self, dim: int, heads: int, conditioned: bool = True, value_position: bool = False):
         super().__init__()
-        self.attn = AttentionLayer(dim, heads, conditioned)
+        self.attn = AttentionLayer(dim, heads, conditioned, value_position)
         self.ffn = FeedForwardLayer(dim, conditioned=conditioned)
 
-    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None):
-        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask, kv, queries), signal)
+    def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None,
+                x_pos=None, c_pos=None):
+        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask, kv, queries, x_pos, c_pos), signal)
 
-    def context_kv(self, context, c_rot=None):
-        return self.attn.attn.project_kv(context, c_rot)
+    def context_kv(self, context, c_rot=None, c_pos=None):
+        return self.attn.attn.project_kv(context, c_rot, c_pos)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
