@@ -335,6 +335,12 @@ def test_value_position_attention_returns_where_its_keys_are_relative_to_the_que
     plain = Attention(12, 2)
     assert torch.allclose(plain(q, ctx, ctx, q_pos=q_pos, k_pos=k_pos), plain(q, ctx, ctx, q_pos=q_pos, k_pos=moved))
     att = Attention(12, 2, value_position=True)
+    for name in ("q", "k", "v"):  # at initialisation it is plain attention: the position inputs weigh zero
+        getattr(plain, name).load_state_dict(getattr(att, name).state_dict())
+    plain.o.bias.data.copy_(att.o.bias.data)
+    plain.o.weight.data.copy_(torch.cat([att.o.weight.data[:, :6], att.o.weight.data[:, 9:15]], 1))
+    torch.testing.assert_close(att(q, ctx, ctx, q_pos=q_pos, k_pos=moved), plain(q, ctx, ctx))
+    torch.nn.init.normal_(att.o.weight)
     got = att(q, ctx, ctx, q_pos=q_pos, k_pos=k_pos)
     assert not torch.allclose(got, att(q, ctx, ctx, q_pos=q_pos, k_pos=moved), atol=1e-4)
     v = att.v(ctx[:, :1]).reshape(2, 1, 2, 6).expand(2, 3, 2, 6)  # uniform weights over equal values

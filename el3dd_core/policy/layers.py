@@ -78,6 +78,11 @@ class Attention(nn.Module):
         self.q, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.o = nn.Linear(dim + (3 * heads if value_position else 0), dim)
         self.k = nn.Linear(dim, dim, bias=False)
+        if value_position:  # the position inputs start at zero weight: at initialisation this is 3DDA's
+            with torch.no_grad():  # attention, and a diffuse read-out (the mean of the whole scene, metres
+                for h in range(heads):  # away) does not swamp the residual stream before it is useful
+                    col = h * (dim // heads + 3) + dim // heads
+                    self.o.weight[:, col:col + 3].zero_()
 
     def project_kv(self, context, k_rot=None, k_pos=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Keys and values of a context, head-split: computed once when the context is constant.
