@@ -59,6 +59,9 @@ def main() -> None:
                     help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
     ap.add_argument("--value-position", default=None, choices=("none", "relative"),
                     help="Both policies' value_position (default: the desk-cpu preset's).")
+    ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
+                    help="The trajectories the VAE is trained on when --work has none yet (default: --observations; "
+                         "sessions 5-14 trained it on keyposes).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
@@ -66,7 +69,8 @@ def main() -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     t0 = time.time()
     if not (w / "vae" / "final" / "metrics.json").exists():
-        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae")]], dict(os.environ))
+        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", args.vae_observations or args.observations]],
+                 dict(os.environ))
     train = []
     for name, extra in (("el3dd", ["--vae", str(w / "vae"), "--components", "sbert"]), ("baseline", [])):
         if not (w / name / "final" / "model.safetensors").exists():
@@ -100,6 +104,7 @@ def main() -> None:
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,
+              "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "bound_chains": bounds,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())

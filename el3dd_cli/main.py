@@ -266,6 +266,9 @@ def train_vae(
     checkpoint_every: int = typer.Option(500, "--checkpoint-every"),
     val_every: int = typer.Option(500, "--val-every"),
     seed: int = typer.Option(0, "--seed"),
+    observations: str = typer.Option("keyposes", "--observations",
+                                     help="Whose trajectories: keyposes (interval starts), frames or mixed, as the "
+                                          "policy's train-ldm --observations."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
     """Train the trajectory VAE (19 poses + gripper states <-> latent) that latent diffusion runs in."""
@@ -275,7 +278,7 @@ def train_vae(
 
     try:
         cfg = VAETrainConfig(steps=steps, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every,
-                             val_every=val_every, seed=seed)
+                             val_every=val_every, seed=seed, observations=observations)
         vcfg = VAEConfig(latent_tokens=latent_tokens, latent_dim=latent_dim, width=width, num_layers=layers, kl_weight=kl_weight)
     except ValueError as e:
         fail(str(e))

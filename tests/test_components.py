@@ -233,6 +233,26 @@ def test_vae_resume_equals_uninterrupted(desk_h5, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a) and full["scale_factor"] == resumed["scale_factor"]
 
 
+@pytest.mark.parametrize("observations", ["frames", "mixed"])
+def test_vae_trains_on_the_trajectories_the_policy_dataset_draws(desk_h5, observations):
+    """Bug: the VAE saw only interval starts while a policy trained with --observations frames/mixed
+    encodes every frame's trajectory to its next keypose through it (reconstructed at 7.1 mm mean and
+    27 mm p95 on the 200-episode desk set, against 3.2 and 14 at interval starts)."""
+    from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+
+    meta = json.loads((desk_h5 / "meta.json").read_text())
+    files = meta["files"][:2]
+    traj, opn = load_targets(desk_h5, files, observations, meta.get("targets", "states"))
+    ds = EpisodeDataset(desk_h5, DatasetConfig(observations=observations, embeddings=()), files=files)
+    assert len(traj) == len(ds) > len(load_targets(desk_h5, files)[0])
+    for i in range(len(ds)):
+        s = ds[i]
+        torch.testing.assert_close(traj[i], s["trajectory"], atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(opn[i], s["trajectory_open"][:, 0])
+    with pytest.raises(ValueError, match="observations must be one of"):
+        VAETrainConfig(observations="every")
+
+
 def test_vae_checkpoint_errors(tmp_path):
     with pytest.raises(VAECheckpointError, match="train one with el3dd train-vae"):
         TrajectoryVAE.from_pretrained(tmp_path)
@@ -324,6 +344,13 @@ def test_train_vae_cli(desk_h5, tmp_path):
     assert "held-out reconstruction" in res.output and (tmp_path / "v" / "final" / "metrics.json").exists()
     res = CliRunner().invoke(app, ["train-vae", str(tmp_path), "--out", str(tmp_path / "w")])
     assert res.exit_code == 1 and "not a preprocessed" in res.output
+    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "f"), "--steps", "3", "--width", "32",
+                                   "--layers", "1", "--observations", "mixed"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "f" / "final" / "metrics.json").read_text())
+    assert metrics["observations"] == "mixed" and "val_pos_mm" in metrics["validation_interval_starts"]
+    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "g"), "--observations", "all"])
+    assert res.exit_code == 1 and "observations must be one of" in res.output
 
 
 def test_latent_sampling_is_not_clipped_to_the_action_range():

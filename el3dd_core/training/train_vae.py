@@ -1,7 +1,10 @@
 """``el3dd train-vae``: fit the trajectory VAE on a preprocessed dataset's targets.
 
-The VAE sees only ``targets/trajectory`` and ``targets/open`` (no images), so the whole target
-set is read into memory once. Held-out episodes (whole files) give the validation errors:
+The VAE sees only the targets (no images), so the whole target set is read into memory once:
+``targets/trajectory`` and ``targets/open`` of the interval starts (``observations="keyposes"``), or
+also the trajectory from every other frame to its next keypose, resampled from the segment's states
+or actions as the policy's dataset does (``"frames"``, ``"mixed"``): a VAE for a policy trained on
+frames must encode their trajectories too, which start mid-motion and are shorter. Held-out episodes (whole files) give the validation errors:
 position (mm), rotation (degrees) and gripper-state accuracy of mean-latent reconstructions.
 At the end the latent scale factor (1 / std of the training latents' means) is stored in the
 config, as latent diffusion models do, so the diffusion model sees unit-variance latents.
@@ -41,24 +44,54 @@ class VAETrainConfig:
     val_every: int = 500
     val_fraction: float = 0.1
     seed: int = 0
+    observations: str = "keyposes"  # whose trajectories: the policy's --observations (data.dataset)
 
     def __post_init__(self):
+        from el3dd_core.data.dataset import OBSERVATIONS
+
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
+        if self.observations not in OBSERVATIONS:
+            raise ValueError(f"observations must be one of {', '.join(OBSERVATIONS)}, got {self.observations!r}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError("val_fraction must be in [0, 1)")
 
 
-def load_targets(data: Path, files: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+def load_targets(data: Path, files: list[str], observations: str = "keyposes",
+                 source: str = "states") -> tuple[torch.Tensor, torch.Tensor]:
+    """Targets of the interval starts (stored by preprocess) and, for ``frames``/``mixed``, of every
+    other frame (computed here). ``mixed`` weighs them as the policy's dataset draws them: each interval
+    start once per frame of its interval, each frame once."""
+    from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
+
     trajs, opens = [], []
     for f in files:
         path = data / f
         try:
             with h5py.File(path, "r") as h:
-                trajs.append(h["targets/trajectory"][:])
-                opens.append(h["targets/open"][:])
+                traj, opn = h["targets/trajectory"][:], h["targets/open"][:]
+                if observations != "keyposes":
+                    starts = [int(a) for a in h["targets/start"][:]]
+                    num_poses = int(h["targets"].attrs["num_poses"])
+                    src = str(h["targets"].attrs.get("source", source))
+                    robot, actions, keys = h["robot_obs"][:], h["actions"][:], h["keyposes"][:]
         except (OSError, KeyError) as e:
             raise DataError(f"{path}: cannot read targets/trajectory and targets/open ({e})") from None
+        if observations == "keyposes":
+            trajs.append(traj)
+            opens.append(opn)
+            continue
+        row = {a: j for j, a in enumerate(starts)}
+        for s, e in sample_intervals(keys):
+            if s not in row:
+                raise DataError(f"{path}: targets/start lacks the interval start {s} (preprocess it again)")
+            n = e - s + 1 if observations == "mixed" else 1  # as the dataset's index: (e - s) times, then as a frame
+            trajs.append(np.repeat(traj[row[s]][None], n, 0))
+            opens.append(np.repeat(opn[row[s]][None], n, 0))
+            for t in range(s + 1, e):
+                tg = sample_targets(robot, t, e, num_poses, actions, src)
+                trajs.append(tg["trajectory"][None].astype(np.float32))
+                opens.append(tg["open"][None].astype(np.float32))
     if not trajs:
         return torch.zeros(0, 19, 9), torch.zeros(0, 19)
     return torch.from_numpy(np.concatenate(trajs)).float(), torch.from_numpy(np.concatenate(opens)).float()
@@ -88,8 +121,9 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
         raise DataError(f"{data}: not a preprocessed el3dd dataset (no meta.json); run el3dd preprocess first")
     meta = json.loads(meta_path.read_text())
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
-    traj, opn = load_targets(data, train_files)
-    val_traj, val_open = load_targets(data, val_files)
+    source = meta.get("targets", "states")
+    traj, opn = load_targets(data, train_files, cfg.observations, source)
+    val_traj, val_open = load_targets(data, val_files, cfg.observations, source)
     if len(traj) == 0:
         raise DataError(f"{data}: no training targets")
     run_cfg = run / "train_config.json"
@@ -150,6 +184,9 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
         vae.cfg.scale_factor = float(1.0 / mean.std().clamp_min(1e-6))
     vae.save_pretrained(run / "final")
     final = reconstruction_errors(vae, val_traj, val_open)
-    write_json(run / "final" / "metrics.json", {"step": step, "validation": final, "train_samples": len(traj),
-                                                "val_samples": len(val_traj), "scale_factor": vae.cfg.scale_factor})
+    metrics = {"step": step, "observations": cfg.observations, "validation": final, "train_samples": len(traj),
+               "val_samples": len(val_traj), "scale_factor": vae.cfg.scale_factor}
+    if cfg.observations != "keyposes":  # the interval starts on their own: where the policy is queried
+        metrics["validation_interval_starts"] = reconstruction_errors(vae, *load_targets(data, val_files))
+    write_json(run / "final" / "metrics.json", metrics)
     return {"step": step, "history": history, "validation": final, "run": str(run), "scale_factor": vae.cfg.scale_factor}
