@@ -236,6 +236,13 @@ def train_ldm(
         pcfg.__post_init__()
     except ValueError as e:
         fail(str(e))
+    if vae is not None and observations != "keyposes":
+        from el3dd_core.training.train_vae import trained_observations
+
+        if trained_observations(vae) == "keyposes":
+            console.print(f"note: {vae} was trained on interval starts only, and a policy trained with --observations "
+                          f"{observations} also encodes every other frame's trajectory through it; el3dd train-vae "
+                          f"--observations {observations} trains one on those (docs/el3dd.md)", style="yellow", soft_wrap=True)
     with progress_bar() as progress:
         bar = progress.add_task("train", total=steps, info="")
 

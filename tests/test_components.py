@@ -353,6 +353,16 @@ def test_train_vae_cli(desk_h5, tmp_path):
     assert res.exit_code == 1 and "observations must be one of" in res.output
 
 
+def test_train_ldm_notes_a_vae_that_never_saw_the_policys_frames(desk_h5, tiny_vae, tmp_path):
+    args = ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--steps", "1", "--val-every", "0",
+            "--checkpoint-every", "0", "--observations"]
+    res = CliRunner().invoke(app, args + ["mixed", "--out", str(tmp_path / "m")])
+    assert res.exit_code == 0, res.output
+    assert "trained on interval starts only" in res.output and "--observations mixed" in res.output
+    res = CliRunner().invoke(app, args + ["keyposes", "--out", str(tmp_path / "k")])
+    assert res.exit_code == 0 and "interval starts only" not in res.output
+
+
 def test_latent_sampling_is_not_clipped_to_the_action_range():
     """Bug: latent sampling reused the position scheduler, which clips the predicted clean sample
     to +-1; unit-variance latents were cut at every step and the decoded plans were garbage."""

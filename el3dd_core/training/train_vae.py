@@ -97,6 +97,19 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
     return torch.from_numpy(np.concatenate(trajs)).float(), torch.from_numpy(np.concatenate(opens)).float()
 
 
+def trained_observations(vae: str | Path) -> str:
+    """The ``observations`` a train-vae folder (the run or its ``final``) was trained on; VAEs
+    written before the option existed were trained on interval starts ("keyposes")."""
+    path = Path(vae)
+    for metrics in (path / "final" / "metrics.json", path / "metrics.json"):
+        if metrics.exists():
+            try:
+                return str(json.loads(metrics.read_text()).get("observations", "keyposes"))
+            except json.JSONDecodeError:
+                break
+    return "keyposes"
+
+
 @torch.no_grad()
 def reconstruction_errors(vae: TrajectoryVAE, traj: torch.Tensor, opn: torch.Tensor) -> dict:
     """Mean-latent reconstruction: mean position error (mm), rotation error (deg), gripper accuracy."""
