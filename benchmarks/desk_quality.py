@@ -69,8 +69,8 @@ def main() -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     t0 = time.time()
     if not (w / "vae" / "final" / "metrics.json").exists():
-        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", args.vae_observations or args.observations]],
-                 dict(os.environ))
+        vae_obs = args.vae_observations or args.observations
+        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", vae_obs]], dict(os.environ))
     train = []
     for name, extra in (("el3dd", ["--vae", str(w / "vae"), "--components", "sbert"]), ("baseline", [])):
         if not (w / name / "final" / "model.safetensors").exists():

@@ -4,7 +4,8 @@ The VAE sees only the targets (no images), so the whole target set is read into 
 ``targets/trajectory`` and ``targets/open`` of the interval starts (``observations="keyposes"``), or
 also the trajectory from every other frame to its next keypose, resampled from the segment's states
 or actions as the policy's dataset does (``"frames"``, ``"mixed"``): a VAE for a policy trained on
-frames must encode their trajectories too, which start mid-motion and are shorter. Held-out episodes (whole files) give the validation errors:
+frames must encode their trajectories too, which start mid-motion and are shorter. Held-out
+episodes (whole files) give the validation errors:
 position (mm), rotation (degrees) and gripper-state accuracy of mean-latent reconstructions.
 At the end the latent scale factor (1 / std of the training latents' means) is stored in the
 config, as latent diffusion models do, so the diffusion model sees unit-variance latents.
@@ -60,8 +61,9 @@ class VAETrainConfig:
 def load_targets(data: Path, files: list[str], observations: str = "keyposes",
                  source: str = "states") -> tuple[torch.Tensor, torch.Tensor]:
     """Targets of the interval starts (stored by preprocess) and, for ``frames``/``mixed``, of every
-    other frame (computed here). ``mixed`` weighs them as the policy's dataset draws them: each interval
-    start once per frame of its interval, each frame once."""
+    other frame (computed here), in the policy dataset's order. ``mixed`` weighs them as that dataset
+    draws them: each interval start e - s + 1 times (once per frame of its interval, and once as a
+    frame), every other frame once."""
     from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
 
     trajs, opens = [], []
