@@ -14,6 +14,10 @@ same state with the same seeds as ``el3dd evaluate`` and its TCP path is compare
 - ``reached_in_order``: how many of the expert's waypoints the TCP passed within 1, 2 and 4 cm,
   in order.
 
+``--instructions training`` tells the policy each task's first training sentence instead of the
+held-out one that ``el3dd evaluate`` gives (CALVIN's protocol): the difference is how much of the
+failure is understanding a new sentence rather than doing the task.
+
     python benchmarks/desk_first_subtask.py --policy runs/desk_quality/el3dd/final_ema --chains 40 \\
         --out benchmarks/results/desk_first_subtask.json
 """
@@ -102,6 +106,8 @@ def main() -> None:
     ap.add_argument("--policy", type=Path, required=True, help="A policy folder (e.g. RUN/final_ema).")
     ap.add_argument("--chains", type=int, default=40, help="The first subtask of the first N protocol chains.")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--instructions", default="held-out", choices=("held-out", "training"),
+                    help="held-out: the evaluation sentences (el3dd evaluate's); training: each task's first training sentence.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     import torch
@@ -109,9 +115,10 @@ def main() -> None:
     from el3dd_core.evaluation.agents import ExpertAgent, PolicyAgent
     from el3dd_core.evaluation.envs import DeskEvalEnv
     from el3dd_core.evaluation.runner import cached_chains
-    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS
+    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS
 
     torch.set_num_threads(args.threads)
+    sentences = EVAL_INSTRUCTIONS if args.instructions == "held-out" else {t: v[0] for t, v in TRAIN_INSTRUCTIONS.items()}
     env = DeskEvalEnv()
     policy = PolicyAgent(args.policy, env.cameras)
     expert = ExpertAgent(env)
@@ -120,9 +127,9 @@ def main() -> None:
     try:
         for k, (state, chain) in enumerate(cached_chains(args.chains)):
             task, seed = chain[0], (0, k, 0)  # the seeds el3dd evaluate gives chain k's first subtask
-            ex = rollout(env, expert, state, task, EVAL_INSTRUCTIONS[task], seed, 360)
+            ex = rollout(env, expert, state, task, sentences[task], seed, 360)
             wps = waypoints(ex["actions"])
-            po = rollout(env, policy, state, task, EVAL_INSTRUCTIONS[task], seed, 360)
+            po = rollout(env, policy, state, task, sentences[task], seed, 360)
             dist = [float(np.linalg.norm(po["tcp"] - w, axis=1).min()) for w in wps]
             rows.append({
                 "chain": k, "task": task, "expert_success": ex["success"], "policy_success": po["success"],
@@ -136,7 +143,8 @@ def main() -> None:
     finally:
         env.close()
 
-    report = {"benchmark": "desk_first_subtask", "policy": str(args.policy), **summarize(rows),
+    report = {"benchmark": "desk_first_subtask", "policy": str(args.policy), "instructions": args.instructions,
+              **summarize(rows),
               "seconds": round(time.perf_counter() - t0, 1), "rows": rows}
     emit(report, args.out)
 

@@ -169,6 +169,9 @@ def train_ldm(
     max_minutes: float = typer.Option(None, "--max-minutes", help="Wall-clock budget: stop (and write the final policy) after it."),
     observations: str = typer.Option("keyposes", "--observations",
                                      help="Training observations: keyposes (3DDA), frames (every frame, to its next keypose) or mixed (half interval starts, half any frame)."),
+    instructions: str = typer.Option("recorded", "--instructions",
+                                     help="Sentence of each training draw: recorded (3DDA: the segment's own) or paraphrases "
+                                          "(any training sentence of its task, from the dataset's paraphrases.json)."),
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
     backbone: str = typer.Option(None, "--backbone",
@@ -211,7 +214,7 @@ def train_ldm(
                           checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding,
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
                           feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,
-                          augment=augment, memory_cache_gb=memory_cache_gb)
+                          augment=augment, memory_cache_gb=memory_cache_gb, instructions=instructions)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:

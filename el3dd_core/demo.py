@@ -131,7 +131,8 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     if not (run / "final" / "model.safetensors").exists():
         tcfg = TrainConfig(steps=1_000_000, batch_size=8, val_every=500, checkpoint_every=500, seed=cfg.seed,
                            components=("sbert",), vae=str(vae_dir), max_minutes=cfg.train_minutes,
-                           ema_decay=cfg.ema_decay, memory_cache_gb=2.0)  # its ~600 samples fit in well under 1 GB
+                           ema_decay=cfg.ema_decay, memory_cache_gb=2.0,  # its ~600 samples fit in well under 1 GB
+                           instructions="paraphrases")
         tick = stage("train-ldm", None)
         r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(), policy_config=preset("desk-cpu"),
                   on_step=lambda step, log: tick(1, loss=log["loss"]))

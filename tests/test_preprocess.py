@@ -329,3 +329,76 @@ def test_memory_cache_gives_the_same_samples_within_its_budget(processed, tiny_r
         DatasetConfig(memory_cache_gb=1, augment="rescale")
     with pytest.raises(ValueError, match="memory_cache_gb"):
         DatasetConfig(memory_cache_gb=-1)
+
+
+def test_paraphrases_are_every_training_sentence_of_each_task_and_are_embedded(processed):
+    """A desk split trains on all of the desk's training sentences of its tasks (and never the held-out one)."""
+    from el3dd_core.data.embeddings import read_embeddings
+    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS
+
+    _, dst, meta = processed
+    table = json.loads((dst / "paraphrases.json").read_text())
+    assert table["source"] == "annotations + desk training paraphrases"
+    recorded = json.loads((dst / "instructions.json").read_text())
+    assert set(table["tasks"]) == {v["task"] for v in recorded.values()}
+    for task, sentences in table["tasks"].items():
+        assert set(sentences) == set(TRAIN_INSTRUCTIONS[task]) and EVAL_INSTRUCTIONS[task] not in sentences
+    for name in meta["embeddings"]:
+        _, feats, _ = read_embeddings(dst / "embeddings" / f"{name}.h5")
+        assert all(s in feats for ss in table["tasks"].values() for s in ss)
+
+
+def test_paraphrases_of_a_calvin_split_are_its_own_annotations(tmp_path):
+    from el3dd_core.data.preprocess import write_paraphrases
+
+    summaries = [{"task": "open_drawer", "instruction": "pull the handle"}, {"task": "open_drawer", "instruction": "open it"},
+                 {"task": "open_drawer", "instruction": "open it"}, {"task": "turn_on_led", "instruction": "press the button"}]
+    assert write_paraphrases(tmp_path, tmp_path, summaries) == {"open_drawer": ["open it", "pull the handle"],
+                                                                "turn_on_led": ["press the button"]}
+    assert json.loads((tmp_path / "paraphrases.json").read_text())["source"] == "annotations"
+
+
+def test_paraphrase_draws_stay_in_the_task_vary_by_round_and_share_one_sentence(processed):
+    """Each draw carries one training sentence of its task, the same one in every embedding, drawn from
+    (seed, index, round): fresh every step, the same again for a resumed run; nothing else changes."""
+    from el3dd_core.data.embeddings import read_embeddings
+
+    _, dst, meta = processed
+    names = tuple(meta["embeddings"])
+    table = json.loads((dst / "paraphrases.json").read_text())["tasks"]
+    feats = {n: read_embeddings(dst / "embeddings" / f"{n}.h5")[1] for n in names}
+    ds = EpisodeDataset(dst, DatasetConfig(embeddings=names, instructions="paraphrases"))
+    recorded = EpisodeDataset(dst, DatasetConfig(embeddings=names))
+    with h5py.File(dst / meta["files"][0], "r") as h:
+        assert recorded[0]["instruction"] == h.attrs["instruction"]
+    seen = []
+    for r in range(12):
+        ds.augment_round = r
+        s = ds[0]
+        assert s["instruction"] in table[s["task"]]
+        for n in names:
+            torch.testing.assert_close(s[f"text_{n}"], torch.from_numpy(feats[n][s["instruction"]]))
+        seen.append(s["instruction"])
+    assert len(set(seen)) >= 4
+    ds.augment_round = 5
+    assert ds[0]["instruction"] == seen[5]
+    torch.testing.assert_close(ds[0]["trajectory"], recorded[0]["trajectory"])
+    torch.testing.assert_close(ds[0]["rgb"], recorded[0]["rgb"])
+    with pytest.raises(ValueError, match="instructions must be one of"):
+        DatasetConfig(instructions="any")
+
+
+def test_paraphrases_need_the_table_and_its_embeddings(processed, tmp_path):
+    _, dst, meta = processed
+    names = tuple(meta["embeddings"])
+    copy = tmp_path / "old"
+    shutil.copytree(dst, copy)
+    (copy / "paraphrases.json").unlink()
+    with pytest.raises(DataError, match=r"paraphrases.json: missing .* run el3dd preprocess again"):
+        EpisodeDataset(copy, DatasetConfig(embeddings=names, instructions="paraphrases"))
+    EpisodeDataset(copy, DatasetConfig(embeddings=names))  # recorded instructions need no table
+    table = json.loads((dst / "paraphrases.json").read_text())
+    next(iter(table["tasks"].values())).append("a sentence nobody embedded")
+    (copy / "paraphrases.json").write_text(json.dumps(table))
+    with pytest.raises(DataError, match=r"\.h5: has no embedding for the paraphrase 'a sentence nobody embedded'"):
+        EpisodeDataset(copy, DatasetConfig(embeddings=names, instructions="paraphrases"))

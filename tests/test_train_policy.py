@@ -100,6 +100,7 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
                                           (["--backbone", "lseg"], "the lseg backbone is the lseg component"),
                                           (["--backbone", "clip_rn50", "--token-stride", "4"], "needs the 'cnn' or 'patch'"),
                                           (["--value-position", "absolute"], "value_position must be"),
+                                          (["--instructions", "any"], "instructions must be one of"),
                                           (["--fps-factor", "0"], "fps_factor must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
@@ -305,3 +306,27 @@ def test_mixed_observations_draw_interval_starts_half_the_time(h5data):
     assert TrainConfig(observations="mixed").observations == "mixed"
     with pytest.raises(ValueError, match="keyposes, frames, mixed"):
         TrainConfig(observations="all")
+
+
+def test_paraphrase_runs_resume_exactly_and_refuse_a_run_started_without_them(h5data, tmp_path):
+    """A draw's sentence depends on (seed, index, step) alone, so a resumed paraphrase run equals the
+    uninterrupted one; a run started before the option (its train_config.json has no field) drew the
+    recorded sentences, so resuming it with paraphrases is refused."""
+    import json
+
+    cfg = dict(instructions="paraphrases", val_every=0)
+    train(h5data, tmp_path / "full", _cfg(**cfg), policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "part", _cfg(steps=2, **cfg), policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "part", _cfg(steps=4, **cfg), resume=True, policy_config=PolicyConfig(**TINY))
+    a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    train(h5data, tmp_path / "rec", _cfg(val_every=0), policy_config=PolicyConfig(**TINY))
+    recorded = load_file(str(tmp_path / "rec" / "final" / "model.safetensors"))
+    assert any(not torch.equal(a[k], recorded[k]) for k in a)  # the sentences did change what it learnt
+    path = tmp_path / "part" / "train_config.json"
+    old = json.loads(path.read_text())
+    del old["train"]["instructions"]
+    path.write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="instructions: 'recorded' != 'paraphrases'"):
+        train(h5data, tmp_path / "part", _cfg(steps=6, **cfg), resume=True, policy_config=PolicyConfig(**TINY))

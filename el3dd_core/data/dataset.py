@@ -27,6 +27,7 @@ from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
 
 
 OBSERVATIONS = ("keyposes", "frames", "mixed")
+INSTRUCTIONS = ("recorded", "paraphrases")
 
 
 @dataclass
@@ -44,6 +45,12 @@ class DatasetConfig:
         ``"mixed"`` (every frame once and each interval start as many times as its interval has
         frames: about half the draws are interval starts, where the policy is queried most, and
         half are frames anywhere, the states it reaches when an interval goes imperfectly).
+    instructions: "recorded" (3DDA: each sample carries its segment's own instruction) or
+        "paraphrases" (every draw carries a sentence drawn uniformly from its task's training
+        sentences, ``paraphrases.json`` written by preprocess). Why: a segment was recorded with one
+        sentence, so with "recorded" a task's samples see only the few sentences its segments drew,
+        and a desk policy solved 13 of 40 first subtasks given a training sentence but 2 of 40 given
+        the held-out one (docs/benchmarks.md, session 15): it had learnt the sentences, not the task.
     memory_cache_gb: keep the finished images and points of up to this many GB of samples in RAM
         (0 = off), so that each sample is read, decompressed and lifted once rather than once per
         draw: the training loop reads on its own thread, and on a 2-core machine that is about a
@@ -61,8 +68,11 @@ class DatasetConfig:
     feature_cache: str | None = None
     observations: str = "keyposes"
     memory_cache_gb: float = 0.0
+    instructions: str = "recorded"
 
     def __post_init__(self):
+        if self.instructions not in INSTRUCTIONS:
+            raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
             raise ValueError(f"memory_cache_gb must be >= 0, got {self.memory_cache_gb}")
         if self.memory_cache_gb and self.augment != "none":
@@ -125,6 +135,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
             if not path.exists():
                 raise DataError(f"{path}: no such embedding file (preprocess with the matching --text-encoders)")
             self.embeddings[name] = read_embeddings(path)
+        self.paraphrases: dict[str, list[str]] = {}
+        if self.cfg.instructions == "paraphrases":
+            self.paraphrases = read_paraphrases(self.root, self.embeddings)
         if self.cfg.feature_cache:
             from el3dd_core.data.feature_cache import cache_path
 
@@ -294,6 +307,10 @@ class EpisodeDataset(torch.utils.data.Dataset):
             sample["rgb"] = rgb
         else:
             sample["features"] = features
+        choices = self.paraphrases.get(sample["task"])
+        if choices:  # one sentence per draw, shared by every embedding; stream 1 of (seed, i, round)
+            rng = np.random.default_rng([self.seed, i, self.augment_round, 1])
+            sample["instruction"] = choices[int(rng.integers(len(choices)))]
         for name, (_, feats, masks) in self.embeddings.items():
             text = sample["instruction"]
             if text not in feats:
@@ -302,3 +319,21 @@ class EpisodeDataset(torch.utils.data.Dataset):
             if masks is not None:
                 sample[f"text_{name}_mask"] = torch.from_numpy(masks[text])
         return sample
+
+
+def read_paraphrases(root: Path, embeddings: dict) -> dict[str, list[str]]:
+    """task -> training sentences from ``root/paraphrases.json``, each checked to have every embedding."""
+    path = root / "paraphrases.json"
+    if not path.exists():
+        raise DataError(f"{path}: missing (datasets preprocessed before session 15 have none); run el3dd "
+                        f"preprocess again with the same --out, which only adds it, or use --instructions recorded")
+    try:
+        tasks = json.loads(path.read_text())["tasks"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise DataError(f"{path}: not a paraphrase table ({type(e).__name__}: {e})") from None
+    for name, (_, feats, _) in embeddings.items():
+        lacking = sorted({t for ts in tasks.values() for t in ts} - set(feats))
+        if lacking:
+            raise DataError(f"{root / 'embeddings' / name}.h5: has no embedding for the paraphrase {lacking[0]!r} "
+                            f"({len(lacking)} missing); run el3dd preprocess again with the same --out")
+    return {t: list(ts) for t, ts in tasks.items()}

@@ -175,12 +175,37 @@ def preprocess(src: str | os.PathLike, dst: str | os.PathLike, cfg: PreprocessCo
             for seg, fut in futures:
                 done(seg, fut.result())
     meta = _meta(split_dir, dst, cfg, [summaries[i] for i in sorted(summaries)], bad)
-    texts = sorted({summaries[i]["instruction"] for i in summaries})
+    paraphrases = write_paraphrases(split_dir, dst, [summaries[i] for i in sorted(summaries)])
+    texts = sorted({summaries[i]["instruction"] for i in summaries} | {t for ts in paraphrases.values() for t in ts})
     meta["embeddings"] = [embedding_file(dst, enc.encoder_id).stem for enc in text_encoders]
     for enc in text_encoders:
         write_embeddings(dst, enc, texts)
     write_json(meta_path, meta)
     return meta
+
+
+def write_paraphrases(split_dir: Path, dst: Path, summaries: list[dict]) -> dict[str, list[str]]:
+    """``dst/paraphrases.json``: each task's training sentences, which ``train-ldm --instructions
+    paraphrases`` draws from (every one is embedded beside the recorded instructions).
+
+    For a CALVIN split they are the annotations it holds for that task. For a split collected from
+    the built-in desk (it has ``collect.json``) they are also all of the desk's training paraphrases
+    of the task (``TRAIN_INSTRUCTIONS``), so data collected before the list grew (three per task, ten
+    since session 15) trains on the whole list. The held-out evaluation sentences are never among them.
+    """
+    tasks: dict[str, set[str]] = {}
+    for s in summaries:
+        tasks.setdefault(s["task"], set()).add(s["instruction"])
+    source = "annotations"
+    if (split_dir / "collect.json").exists():
+        from el3dd_core.tasks.instructions import TRAIN_INSTRUCTIONS
+
+        source = "annotations + desk training paraphrases"
+        for task, sentences in tasks.items():
+            sentences.update(TRAIN_INSTRUCTIONS.get(task, ()))
+    out = {t: sorted(v) for t, v in sorted(tasks.items())}
+    write_json(dst / "paraphrases.json", {"source": source, "tasks": out})
+    return out
 
 
 def _check_settings(dst: Path, have: dict, cfg: PreprocessConfig) -> None:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from el3dd_core.data.calvin_split import DataError
-from el3dd_core.data.dataset import OBSERVATIONS, DatasetConfig, EpisodeDataset
+from el3dd_core.data.dataset import INSTRUCTIONS, OBSERVATIONS, DatasetConfig, EpisodeDataset
 from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
 from el3dd_core.policy.configuration import PolicyConfig, preset
@@ -54,6 +54,8 @@ class TrainConfig:
         budgeted run equals the first N steps of an unbudgeted one.
     memory_cache_gb: RAM for the training samples' finished images and points (``DatasetConfig``);
         0 = read every draw from disk. It changes the speed only: the batches are the same.
+    instructions: "recorded" (3DDA) or "paraphrases": which sentence a training draw carries (see
+        ``DatasetConfig``); validation always uses the recorded ones.
     """
 
     preset: str = "desk-cpu"
@@ -78,8 +80,11 @@ class TrainConfig:
     max_minutes: float | None = None
     observations: str = "keyposes"
     memory_cache_gb: float = 0.0
+    instructions: str = "recorded"
 
     def __post_init__(self):
+        if self.instructions not in INSTRUCTIONS:
+            raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
             raise ValueError(f"memory_cache_gb must be >= 0, got {self.memory_cache_gb}")
         if self.memory_cache_gb and self.augment != "none":
@@ -180,7 +185,7 @@ def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, se
 # What a resumed run must share with its start: the samples it draws and how it learns from them. Why:
 # changing one would continue the weights under other rules, and --resume promises the uninterrupted run.
 # steps, max_minutes, checkpoint/validation cadence and the memory cache may change.
-RESUME_FIXED_FIELDS = ("observations", "augment", "batch_size", "seed", "val_fraction", "components", "vae",
+RESUME_FIXED_FIELDS = ("observations", "instructions", "augment", "batch_size", "seed", "val_fraction", "components", "vae",
                        "text_embedding", "sbert_embedding", "feature_cache", "lr", "lr_schedule", "warmup_steps",
                        "weight_decay", "ema_decay")
 
@@ -214,7 +219,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     sbert_key = f"text_{sbert}" if sbert else None
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
     dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache,
-                         observations=cfg.observations, memory_cache_gb=cfg.memory_cache_gb)
+                         observations=cfg.observations, memory_cache_gb=cfg.memory_cache_gb,
+                         instructions=cfg.instructions)
     from el3dd_core.data.embeddings import read_encoder_spec
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
@@ -269,7 +275,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         from safetensors.torch import load_file
 
         if run_cfg_path.exists():
-            started = json.loads(run_cfg_path.read_text())["train"]
+            started = {"instructions": "recorded", **json.loads(run_cfg_path.read_text())["train"]}  # before the field
             now = json.loads(json.dumps(asdict(cfg)))
             changed = [f"{k}: {started.get(k)!r} != {now[k]!r}" for k in RESUME_FIXED_FIELDS if started.get(k, now[k]) != now[k]]
             if changed:
