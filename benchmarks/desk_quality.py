@@ -64,6 +64,8 @@ def main() -> None:
                          "sessions 5-14 trained it on keyposes).")
     ap.add_argument("--instructions", default="recorded", choices=("recorded", "paraphrases"),
                     help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
+    ap.add_argument("--noise-draws", type=int, default=1,
+                    help="train-ldm --noise-draws of both policies (diffusion steps per observation and step).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
@@ -82,7 +84,8 @@ def main() -> None:
                                   "--checkpoint-every", "500", "--ema", str(args.ema), "--lr", str(args.lr),
                                   "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
                                   "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
-                                  "--observations", args.observations, "--instructions", args.instructions]
+                                  "--observations", args.observations, "--instructions", args.instructions,
+                                  "--noise-draws", str(args.noise_draws)]
                                  + (["--backbone", args.backbone] if args.backbone else [])
                                  + (["--value-position", args.value_position] if args.value_position else [])
                                  + extra + resume)
@@ -103,7 +106,7 @@ def main() -> None:
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
               "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
-              "instructions": args.instructions,
+              "instructions": args.instructions, "noise_draws": args.noise_draws,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,

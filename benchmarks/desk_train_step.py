@@ -1,11 +1,19 @@
 """Where a desk-cpu EL3DD training step's time goes, on a real preprocessed dataset: reading the
 batch (from disk, and from the memory cache) and the step itself (forward, backward, AdamW), per
-sample, at several batch sizes, for each image backbone (``--backbones cnn,patch``). Random
+sample, at several batch sizes, for each image backbone (``--backbones cnn,patch``) and count of
+noise draws per observation (``--noise-draws 1,2,4``: ``train-ldm --noise-draws``). Random
 weights (the cost does not depend on them), one thread by default: the desk quality benchmark
 trains two policies at once, one thread each.
 
     python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8,32 --backbones cnn,patch \
         --out benchmarks/results/desk_train_step_backbones.json
+
+    python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8 --backbones patch --noise-draws 1,2,4 \
+        --out benchmarks/results/desk_train_step_noise_draws.json
+
+A variant with K noise draws is reported under ``"patch"`` (K = 1) or ``"patch/draws=K"``; its
+``step_ms_per_sample`` is per observation (each with K diffusion steps). The optimizer is el3dd's
+(fused AdamW, ``make_optimizer``).
 
 The memory-cache rows read the same samples twice and time the second pass, so they show a
 cache that holds the whole set; the disk rows first open every file and read its small arrays,
@@ -25,6 +33,7 @@ import torch
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
 from el3dd_core.policy.configuration import preset
 from el3dd_core.policy.modeling import DiffuserActor
+from el3dd_core.training.checkpoint import make_optimizer
 from el3dd_core.training.train_policy import _collate, split_files
 from el3dd_core.vae.configuration import VAEConfig
 from report import emit
@@ -37,6 +46,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7, help="Timed steps per batch size (median reported).")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--backbones", default="cnn,patch", help="Comma list of desk-cpu image backbones to time.")
+    ap.add_argument("--noise-draws", default="1", help="Comma list of noise draws per observation.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -48,18 +58,20 @@ def main() -> None:
     disk = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,)), files=files)
     ram = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,), memory_cache_gb=64), files=files)
     key = f"text_{sbert}"
-    backbones = args.backbones.split(",")
+    draws = [int(k) for k in args.noise_draws.split(",")]
+    variants = {(name if k == 1 else f"{name}/draws={k}"): (name, k) for name in args.backbones.split(",") for k in draws}
+    backbones = list(variants)
     models, opts = {}, {}
-    for name in backbones:  # the same batches time every backbone, interleaved: a fair same-run comparison
+    for name in backbones:  # the same batches time every variant, interleaved: a fair same-run comparison
         cfg = preset("desk-cpu")
-        cfg.backbone = name
+        cfg.backbone = variants[name][0]
         cfg.text_dim = cfg.sbert_dim = int(disk[0][key].shape[-1])
         cfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
         cfg.diffusion, cfg.vae = "latent", VAEConfig(num_poses=cfg.num_poses).to_dict()
         cfg.__post_init__()
         torch.manual_seed(0)
         models[name] = DiffuserActor(cfg).train()
-        opts[name] = torch.optim.AdamW([p for p in models[name].parameters() if p.requires_grad], lr=3e-4)
+        opts[name] = make_optimizer([p for p in models[name].parameters() if p.requires_grad], 3e-4, 5e-3)
     for fi in range(len(disk.files)):  # open every file once, as a long run has
         disk._file(fi)
     g = torch.Generator().manual_seed(0)
@@ -76,10 +88,10 @@ def main() -> None:
             t = time.perf_counter()
             _collate(ram, idx)
             t_ram = time.perf_counter() - t
-            noise = models[backbones[0]].draw_noise(b, g)
+            noise = {k: models[backbones[0]].draw_noise(b, g, k) for k in draws}
             for name in backbones:
                 t = time.perf_counter()
-                out = models[name](batch, key, noise, key)
+                out = models[name](batch, key, noise[variants[name][1]], key)
                 opts[name].zero_grad(set_to_none=True)
                 out["loss"].backward()
                 opts[name].step()

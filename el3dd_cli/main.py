@@ -172,6 +172,8 @@ def train_ldm(
     instructions: str = typer.Option("recorded", "--instructions",
                                      help="Sentence of each training draw: recorded (3DDA: the segment's own) or paraphrases "
                                           "(any training sentence of its task, from the dataset's paraphrases.json)."),
+    noise_draws: int = typer.Option(1, "--noise-draws",
+                                    help="Diffusion steps per observation and training step, from one scene encoding (3DDA: 1)."),
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
     backbone: str = typer.Option(None, "--backbone",
@@ -214,7 +216,8 @@ def train_ldm(
                           checkpoint_every=checkpoint_every, val_every=val_every, seed=seed, text_embedding=text_embedding,
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
                           feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,
-                          augment=augment, memory_cache_gb=memory_cache_gb, instructions=instructions)
+                          augment=augment, memory_cache_gb=memory_cache_gb, instructions=instructions,
+                          noise_draws=noise_draws)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:

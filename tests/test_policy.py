@@ -402,3 +402,35 @@ def test_value_position_policies_are_translation_invariant_and_round_trip(tmp_pa
         torch.manual_seed(0)
         plain = DiffuserActor(PolicyConfig.from_dict({**cfg.to_dict(), "value_position": "none"}))
         assert sum(p.numel() for p in plain.parameters()) < sum(p.numel() for p in m.parameters())
+
+
+@pytest.mark.parametrize("diffusion", ["action", "latent"])
+def test_noise_draws_equal_the_batch_repeated(diffusion):
+    """K noise draws per observation (one encoder pass) give the loss and gradients of the batch with
+    every observation repeated K times under the same noise: the same objective, cheaper."""
+    from el3dd_core.vae.configuration import VAEConfig
+
+    vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict() if diffusion == "latent" else None
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(diffusion=diffusion, vae=vae, proprio="pose"))
+    for p in m.parameters():  # AdaLN starts at zero: perturb it so that every input matters
+        p.data.add_(torch.randn_like(p) * 0.05)
+    batch, k = _batch(b=3), 4
+    noise = m.draw_noise(3, torch.Generator().manual_seed(1), draws=k)
+    assert noise[0].shape[0] == 12
+    grads = []
+    for b in (batch, {n: v.repeat_interleave(k, 0) for n, v in batch.items()}):
+        m.zero_grad()
+        loss = m.compute_loss(b, "text", noise=noise)["loss"]
+        loss.backward()
+        grads.append((loss.detach(), [p.grad.clone() for p in m.parameters() if p.grad is not None]))
+    torch.testing.assert_close(grads[0][0], grads[1][0], atol=1e-6, rtol=1e-5)
+    assert len(grads[0][1]) == len(grads[1][1]) > 0
+    for a, b in zip(grads[0][1], grads[1][1]):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
+    # and the draws are not all the same diffusion step: K draws are K different estimates
+    assert noise[0].view(3, k).unique(dim=1).shape[1] > 1
+    with pytest.raises(ValueError, match="does not fit a batch of 3"):
+        m.compute_loss(batch, "text", noise=m.draw_noise(2, torch.Generator().manual_seed(1), draws=2))
+    with pytest.raises(ValueError, match="draws must be >= 1"):
+        m.draw_noise(3, draws=0)

@@ -26,15 +26,22 @@ def _cfg(**kw):
     return TrainConfig(**base)
 
 
-def test_resume_equals_uninterrupted(h5data, tmp_path):
-    full = train(h5data, tmp_path / "full", _cfg(), policy_config=PolicyConfig(**TINY))
+def _resumed_equals_uninterrupted(data, tmp_path, **cfg) -> dict:
+    """Train 4 steps in one go and 2 + 2 with a resume between (into ``part``); assert the final
+    weights are bit-identical and return them."""
+    full = train(data, tmp_path / "full", _cfg(**cfg), policy_config=PolicyConfig(**TINY))
     assert full["step"] == 4
-    train(h5data, tmp_path / "part", _cfg(steps=2), policy_config=PolicyConfig(**TINY))
-    train(h5data, tmp_path / "part", _cfg(steps=4), resume=True, policy_config=PolicyConfig(**TINY))
+    train(data, tmp_path / "part", _cfg(steps=2, **cfg), policy_config=PolicyConfig(**TINY))
+    train(data, tmp_path / "part", _cfg(steps=4, **cfg), resume=True, policy_config=PolicyConfig(**TINY))
     a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
     b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
     for k in a:
         assert torch.equal(a[k], b[k]), k
+    return a
+
+
+def test_resume_equals_uninterrupted(h5data, tmp_path):
+    _resumed_equals_uninterrupted(h5data, tmp_path)
 
 
 def test_refuses_existing_run_and_unprocessed_data(h5data, tmp_path):
@@ -65,7 +72,7 @@ _DDP = r"""
 import sys, torch
 from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.training.train_policy import TrainConfig, train
-cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5)
+cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5, noise_draws=2)
 train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
 """ % TINY
 
@@ -101,6 +108,7 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path):
                                           (["--backbone", "clip_rn50", "--token-stride", "4"], "needs the 'cnn' or 'patch'"),
                                           (["--value-position", "absolute"], "value_position must be"),
                                           (["--instructions", "any"], "instructions must be one of"),
+                                          (["--noise-draws", "0"], "noise_draws must be"),
                                           (["--fps-factor", "0"], "fps_factor must be")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
@@ -165,13 +173,7 @@ def test_memory_cache_trains_the_same_weights(h5data, tmp_path):
 
 
 def test_resume_is_bit_exact_with_augmentation(h5data, tmp_path):
-    cfg = dict(augment="rescale", val_every=0)
-    train(h5data, tmp_path / "full", _cfg(**cfg), policy_config=PolicyConfig(**TINY))
-    train(h5data, tmp_path / "part", _cfg(steps=2, **cfg), policy_config=PolicyConfig(**TINY))
-    train(h5data, tmp_path / "part", _cfg(steps=4, **cfg), resume=True, policy_config=PolicyConfig(**TINY))
-    a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
-    b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    _resumed_equals_uninterrupted(h5data, tmp_path, augment="rescale", val_every=0)
 
 
 def test_frame_observations_give_every_frame_a_sample(h5data):
@@ -315,12 +317,7 @@ def test_paraphrase_runs_resume_exactly_and_refuse_a_run_started_without_them(h5
     import json
 
     cfg = dict(instructions="paraphrases", val_every=0)
-    train(h5data, tmp_path / "full", _cfg(**cfg), policy_config=PolicyConfig(**TINY))
-    train(h5data, tmp_path / "part", _cfg(steps=2, **cfg), policy_config=PolicyConfig(**TINY))
-    train(h5data, tmp_path / "part", _cfg(steps=4, **cfg), resume=True, policy_config=PolicyConfig(**TINY))
-    a = load_file(str(tmp_path / "full" / "final" / "model.safetensors"))
-    b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    a = _resumed_equals_uninterrupted(h5data, tmp_path, **cfg)
     train(h5data, tmp_path / "rec", _cfg(val_every=0), policy_config=PolicyConfig(**TINY))
     recorded = load_file(str(tmp_path / "rec" / "final" / "model.safetensors"))
     assert any(not torch.equal(a[k], recorded[k]) for k in a)  # the sentences did change what it learnt
@@ -330,3 +327,28 @@ def test_paraphrase_runs_resume_exactly_and_refuse_a_run_started_without_them(h5
     path.write_text(json.dumps(old))
     with pytest.raises(ValueError, match="instructions: 'recorded' != 'paraphrases'"):
         train(h5data, tmp_path / "part", _cfg(steps=6, **cfg), resume=True, policy_config=PolicyConfig(**TINY))
+
+
+def test_noise_draw_runs_resume_exactly_and_refuse_other_draws(h5data, tmp_path):
+    """``noise_draws`` draws its noise from (seed, step) like the rest of a batch, so a resumed run
+    equals the uninterrupted one; it changes what a step learns, so a run started with one count
+    (or before the field, which counts as 1) refuses to resume with another."""
+    import json
+
+    a = _resumed_equals_uninterrupted(h5data, tmp_path, noise_draws=3, val_every=0)
+    train(h5data, tmp_path / "one", _cfg(val_every=0), policy_config=PolicyConfig(**TINY))
+    one = load_file(str(tmp_path / "one" / "final" / "model.safetensors"))
+    assert any(not torch.equal(a[k], one[k]) for k in a)
+    with pytest.raises(ValueError, match="noise_draws: 3 != 2"):
+        train(h5data, tmp_path / "part", _cfg(steps=6, noise_draws=2, val_every=0), resume=True,
+              policy_config=PolicyConfig(**TINY))
+    path = tmp_path / "one" / "train_config.json"
+    old = json.loads(path.read_text())
+    del old["train"]["noise_draws"]
+    path.write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="noise_draws: 1 != 3"):
+        train(h5data, tmp_path / "one", _cfg(steps=6, noise_draws=3, val_every=0), resume=True,
+              policy_config=PolicyConfig(**TINY))
+    train(h5data, tmp_path / "one", _cfg(steps=6, val_every=0), resume=True, policy_config=PolicyConfig(**TINY))
+    with pytest.raises(ValueError, match="noise_draws must be >= 1"):
+        TrainConfig(noise_draws=0)

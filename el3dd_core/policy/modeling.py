@@ -88,9 +88,16 @@ class DiffuserActor(nn.Module):
         """The training loss (so that DistributedDataParallel sees a forward call)."""
         return self.compute_loss(batch, text_key, noise=noise, sbert_key=sbert_key)
 
-    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> tuple:
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None, draws: int = 1) -> tuple:
         """(t, eps_pos, eps_rot) for a batch: drawn outside the loss so that a data-parallel run can
-        draw the global batch's noise once and give each rank its slice."""
+        draw the global batch's noise once and give each rank its slice.
+
+        ``draws`` K > 1 gives each observation K diffusion steps and noises (``batch_size * K`` rows,
+        observation-major: rows ``i * K`` to ``i * K + K - 1`` are observation ``i``'s), which
+        ``compute_loss`` denoises from one encoding of the observation (see there)."""
+        if draws < 1:
+            raise ValueError(f"draws must be >= 1, got {draws}")
+        batch_size *= draws
         sched = self.latent_scheduler if self.vae is not None else self.pos_scheduler
         t = torch.randint(0, sched.cfg.num_train_timesteps, (batch_size,), generator=generator)
         if self.vae is not None:  # (t, latent noise, an empty rotation slot)
@@ -104,25 +111,38 @@ class DiffuserActor(nn.Module):
                      noise: tuple | None = None, sbert_key: str | None = None) -> dict:
         """The loss on one batch of ``EpisodeDataset`` samples: 3DDA's in action space, the paper's
         ``||eps_theta(o, l, c, h_i, i) - eps||^2`` in latent space. ``text_key``/``sbert_key`` name
-        the embeddings (the S-BERT one only with the sbert component)."""
+        the embeddings (the S-BERT one only with the sbert component).
+
+        ``noise`` with K times the batch's rows (``draw_noise(..., draws=K)``) denoises every
+        observation at K diffusion steps, from one pass of the scene encoder, and averages the loss
+        over all of them. Why: on a CPU the encoder (pixels, point tokens, proprioception, FPS and the
+        scene keys and values) is most of a desk step, while the loss of one diffusion step is a
+        noisy estimate of the denoiser's error over all of them; K draws buy K estimates for the
+        price of the denoiser alone. The expected loss is the same as with K = 1."""
         inputs = self.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch[text_key], batch.get(f"{text_key}_mask"),
                                      batch.get("rgb"), batch.get("features"), batch[sbert_key] if sbert_key else None)
         ctx, lang, mask = self.encode(inputs)
-        traj = batch["trajectory"]
+        traj, traj_open = batch["trajectory"], batch["trajectory_open"]
+        k = 1 if noise is None else noise[0].shape[0] // traj.shape[0]
+        if noise is not None and noise[0].shape[0] != k * traj.shape[0]:
+            raise ValueError(f"noise for {noise[0].shape[0]} rows does not fit a batch of {traj.shape[0]}")
+        if k > 1:
+            ctx, lang, mask = repeat_batch((ctx, lang, mask), k)
+        rep = (lambda x: x.repeat_interleave(k, 0)) if k > 1 else (lambda x: x)  # noqa: E731
         if self.vae is not None:
             t, eps, _ = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
             with torch.no_grad():
-                mean, _ = self.vae.encode(traj, batch["trajectory_open"][..., 0])
-            z0 = mean * self.vae.cfg.scale_factor  # the encoder mean: deterministic targets
+                mean, _ = self.vae.encode(traj, traj_open[..., 0])
+            z0 = rep(mean * self.vae.cfg.scale_factor)  # the encoder mean: deterministic targets
             pred, _, _ = self.denoiser(self.latent_scheduler.add_noise(z0, eps, t), t, ctx, lang, mask)
             loss = F.mse_loss(pred, self._target(self.latent_scheduler, eps, z0))
             return {"loss": loss, "latent": loss.detach()}
-        pos, rot = self.normalize_pos(traj[..., :3]), traj[..., 3:]
+        pos, rot = rep(self.normalize_pos(traj[..., :3])), rep(traj[..., 3:])
         t, eps_pos, eps_rot = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
         noisy = torch.cat([self.pos_scheduler.add_noise(pos, eps_pos, t), self.rot_scheduler.add_noise(rot, eps_rot, t)], -1)
         pred_pos, pred_rot, open_logits = self.denoiser(noisy, t, ctx, lang, mask)
         return dda_loss(pred_pos, self._target(self.pos_scheduler, eps_pos, pos), pred_rot,
-                        self._target(self.rot_scheduler, eps_rot, rot), open_logits, batch["trajectory_open"])
+                        self._target(self.rot_scheduler, eps_rot, rot), open_logits, rep(traj_open))
 
     @staticmethod
     def _target(scheduler: NoiseScheduler, noise: torch.Tensor, clean: torch.Tensor) -> torch.Tensor:

@@ -26,7 +26,7 @@ from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
 from el3dd_core.policy.configuration import PolicyConfig, preset
 from el3dd_core.policy.modeling import DiffuserActor
-from el3dd_core.training.checkpoint import load_optimizer, resume_point, save_checkpoint
+from el3dd_core.training.checkpoint import load_optimizer, make_optimizer, resume_point, save_checkpoint
 
 
 @dataclass
@@ -56,6 +56,9 @@ class TrainConfig:
         0 = read every draw from disk. It changes the speed only: the batches are the same.
     instructions: "recorded" (3DDA) or "paraphrases": which sentence a training draw carries (see
         ``DatasetConfig``); validation always uses the recorded ones.
+    noise_draws: diffusion steps (and noises) per observation and training step, all denoised from
+        one pass of the scene encoder (``DiffuserActor.compute_loss`` says why); 1 is 3DDA's recipe.
+        A step then costs the encoder once and the denoiser ``noise_draws`` times.
     """
 
     preset: str = "desk-cpu"
@@ -81,8 +84,11 @@ class TrainConfig:
     observations: str = "keyposes"
     memory_cache_gb: float = 0.0
     instructions: str = "recorded"
+    noise_draws: int = 1
 
     def __post_init__(self):
+        if self.noise_draws < 1:
+            raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
         if self.instructions not in INSTRUCTIONS:
             raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
@@ -185,7 +191,7 @@ def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, se
 # What a resumed run must share with its start: the samples it draws and how it learns from them. Why:
 # changing one would continue the weights under other rules, and --resume promises the uninterrupted run.
 # steps, max_minutes, checkpoint/validation cadence and the memory cache may change.
-RESUME_FIXED_FIELDS = ("observations", "instructions", "augment", "batch_size", "seed", "val_fraction", "components", "vae",
+RESUME_FIXED_FIELDS = ("observations", "instructions", "noise_draws", "augment", "batch_size", "seed", "val_fraction", "components", "vae",
                        "text_embedding", "sbert_embedding", "feature_cache", "lr", "lr_schedule", "warmup_steps",
                        "weight_decay", "ema_decay")
 
@@ -268,14 +274,15 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
                          f"sees {pcfg.image_size} px: inference would see another token grid; use image_size "
                          f"{dcfg.crop[1] - dcfg.crop[0]} or no cache")
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = make_optimizer(params, cfg.lr, cfg.weight_decay)
     ema = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad} if cfg.ema_decay else None
     start, history = 0, []
     if ckpt is not None:
         from safetensors.torch import load_file
 
         if run_cfg_path.exists():
-            started = {"instructions": "recorded", **json.loads(run_cfg_path.read_text())["train"]}  # before the field
+            started = {"instructions": "recorded", "noise_draws": 1,  # runs started before these fields
+                       **json.loads(run_cfg_path.read_text())["train"]}
             now = json.loads(json.dumps(asdict(cfg)))
             changed = [f"{k}: {started.get(k)!r} != {now[k]!r}" for k in RESUME_FIXED_FIELDS if started.get(k, now[k]) != now[k]]
             if changed:
@@ -323,11 +330,12 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         while step < cfg.steps and not out_of_time():
             g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             idx = torch.randint(0, len(train_ds), (cfg.batch_size,), generator=g)
-            t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g)
+            t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g, cfg.noise_draws)
             sl = slice(rank * per_rank, (rank + 1) * per_rank)
+            nsl = slice(rank * per_rank * cfg.noise_draws, (rank + 1) * per_rank * cfg.noise_draws)
             train_ds.augment_round = step
             batch = _collate(train_ds, idx[sl])
-            out = net(batch, text_key, (t[sl], e_pos[sl], e_rot[sl]), sbert_key)
+            out = net(batch, text_key, (t[nsl], e_pos[nsl], e_rot[nsl]), sbert_key)
             opt.zero_grad(set_to_none=True)
             out["loss"].backward()
             for group in opt.param_groups:

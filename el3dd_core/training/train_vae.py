@@ -26,7 +26,7 @@ import torch
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
-from el3dd_core.training.checkpoint import load_optimizer, resume_point, save_checkpoint
+from el3dd_core.training.checkpoint import load_optimizer, make_optimizer, resume_point, save_checkpoint
 from el3dd_core.training.train_policy import split_files
 from el3dd_core.vae.configuration import VAEConfig
 from el3dd_core.vae.modeling import TrajectoryVAE
@@ -152,7 +152,7 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
         vcfg = VAEConfig.from_dict(saved)
     torch.manual_seed(cfg.seed)
     vae = TrajectoryVAE(vcfg)
-    opt = torch.optim.AdamW(vae.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = make_optimizer(vae.parameters(), cfg.lr, cfg.weight_decay)
     start, history = 0, []
     if ckpt is not None:
         from safetensors.torch import load_file
