@@ -72,7 +72,7 @@ _DDP = r"""
 import sys, torch
 from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.training.train_policy import TrainConfig, train
-cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5, noise_draws=2)
+cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5)
 train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
 """ % TINY
 
@@ -352,3 +352,40 @@ def test_noise_draw_runs_resume_exactly_and_refuse_other_draws(h5data, tmp_path)
     train(h5data, tmp_path / "one", _cfg(steps=6, val_every=0), resume=True, policy_config=PolicyConfig(**TINY))
     with pytest.raises(ValueError, match="noise_draws must be >= 1"):
         TrainConfig(noise_draws=0)
+
+
+def test_rank_slices_of_noise_draws_average_to_the_global_batch(h5data):
+    """Under torchrun each rank takes ``rank_slices`` of the global batch and its K noise draws per
+    observation, and DistributedDataParallel averages the ranks' gradients: that average must be the
+    global batch's gradient. (The torchrun test runs K = 1: with K = 2 its 3 AdamW steps turned a
+    rounding-level difference of one near-zero gradient into an lr-sized step, as in policy.md.)"""
+    import json
+
+    from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+    from el3dd_core.policy.modeling import DiffuserActor
+    from el3dd_core.training.train_policy import _collate, rank_slices
+
+    meta = json.loads((h5data / "meta.json").read_text())
+    emb = meta["embeddings"][0]
+    ds = EpisodeDataset(h5data, DatasetConfig(embeddings=(emb,)))
+    cfg = PolicyConfig(**TINY)
+    cfg.text_dim = int(ds[0][f"text_{emb}"].shape[-1])
+    torch.manual_seed(0)
+    m = DiffuserActor(cfg).train()
+    for p in m.parameters():  # AdaLN starts at zero: perturb it so that every input matters
+        p.data.add_(torch.randn_like(p) * 0.05)
+    idx = torch.tensor([0, 1, 2, 3, 1, 0])
+    noise = m.draw_noise(6, torch.Generator().manual_seed(1), draws=3)
+
+    def grads(b, n):
+        m.zero_grad()
+        m.compute_loss(b, f"text_{emb}", noise=n)["loss"].backward()
+        return [p.grad.clone() for p in m.parameters() if p.grad is not None]
+
+    full = grads(_collate(ds, idx), noise)
+    parts = []
+    for rank in range(3):
+        sl, nsl = rank_slices(rank, 2, 3)
+        parts.append(grads(_collate(ds, idx[sl]), tuple(x[nsl] for x in noise)))
+    for i, g in enumerate(full):
+        torch.testing.assert_close(g, sum(p[i] for p in parts) / 3, atol=2e-6, rtol=1e-4)

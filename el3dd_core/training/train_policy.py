@@ -164,6 +164,13 @@ def _dist() -> tuple[int, int]:
     return 0, 1
 
 
+def rank_slices(rank: int, per_rank: int, noise_draws: int) -> tuple[slice, slice]:
+    """This rank's slice of the global batch's observations, and of its noise rows (``noise_draws``
+    per observation, observation-major: see ``DiffuserActor.draw_noise``)."""
+    return (slice(rank * per_rank, (rank + 1) * per_rank),
+            slice(rank * per_rank * noise_draws, (rank + 1) * per_rank * noise_draws))
+
+
 def _collate(ds: EpisodeDataset, idx) -> dict:
     return torch.utils.data.default_collate([ds[int(i)] for i in idx])
 
@@ -331,8 +338,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             idx = torch.randint(0, len(train_ds), (cfg.batch_size,), generator=g)
             t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g, cfg.noise_draws)
-            sl = slice(rank * per_rank, (rank + 1) * per_rank)
-            nsl = slice(rank * per_rank * cfg.noise_draws, (rank + 1) * per_rank * cfg.noise_draws)
+            sl, nsl = rank_slices(rank, per_rank, cfg.noise_draws)
             train_ds.augment_round = step
             batch = _collate(train_ds, idx[sl])
             out = net(batch, text_key, (t[nsl], e_pos[nsl], e_rot[nsl]), sbert_key)
