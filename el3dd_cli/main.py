@@ -27,6 +27,9 @@ def collect(
     workers: int = typer.Option(1, "--workers", help="Parallel simulator processes."),
     chain_length: int = typer.Option(5, "--chain-length", help="Subtasks per recorded chain (1..5)."),
     subtask_steps: int = typer.Option(360, "--subtask-steps", help="Step budget of each subtask."),
+    segment_end: str = typer.Option("success", "--segment-end",
+                                    help="success (an annotation ends where the oracle first sees the task done) or "
+                                         "skill (the expert finishes its skill and the annotation covers it)."),
 ) -> None:
     """Record scripted-expert chains on the desk in CALVIN's on-disk layout (resumable)."""
     from el3dd_core.data.collect import CollectConfig, CollectError, check_out_dir, collect as run_collect
@@ -34,7 +37,8 @@ def collect(
     if workers < 1:
         fail(f"--workers must be >= 1, got {workers}")
     try:
-        cfg = CollectConfig(episodes=episodes, seed=seed, chain_length=chain_length, subtask_steps=subtask_steps)
+        cfg = CollectConfig(episodes=episodes, seed=seed, chain_length=chain_length, subtask_steps=subtask_steps,
+                            segment_end=segment_end)
         check_out_dir(out, cfg)
     except CollectError as e:
         fail(str(e))

@@ -86,3 +86,29 @@ def test_cli_bad_input_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "0"],
                        capture_output=True, text=True)
     assert r.returncode == 1 and "--episodes" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "1",
+                        "--segment-end", "end"], capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and "--segment-end must be success or skill" in lines[0]
+
+
+def test_skill_segments_run_past_success_on_the_same_frames(dataset, tmp_path):
+    """--segment-end skill: the same episode, the same frames up to success, then the rest of the skill."""
+    out, cfg, _ = dataset
+    skill_cfg = CollectConfig(episodes=1, seed=cfg.seed, chain_length=cfg.chain_length, segment_end="skill")
+    skill = collect(tmp_path / "skill", skill_cfg)
+    assert skill["successful_subtasks"] == 1
+    ann = {d: np.load(d / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+           for d in (out, tmp_path / "skill")}
+    (s0, e0), (s1, e1) = ann[out]["info"]["indx"][0], ann[tmp_path / "skill"]["info"]["indx"][0]
+    assert ann[out]["language"]["task"][0] == ann[tmp_path / "skill"]["language"]["task"][0]
+    assert s0 == s1 and e1 > e0 + 5, (e0, e1)
+    for fid in (s0, (s0 + e0) // 2, e0):
+        a, b = (np.load(d / f"episode_{fid:07d}.npz") for d in (out, tmp_path / "skill"))
+        np.testing.assert_array_equal(a["robot_obs"], b["robot_obs"])
+        np.testing.assert_array_equal(a["actions"], b["actions"])
+    assert json.loads((tmp_path / "skill" / "collect.json").read_text())["segment_end"] == "skill"
+    with pytest.raises(CollectError, match="segment_end=skill"):
+        collect(tmp_path / "skill", CollectConfig(episodes=1, seed=cfg.seed, chain_length=cfg.chain_length))
+    with pytest.raises(CollectError, match="--segment-end"):
+        CollectConfig(episodes=1, segment_end="end")

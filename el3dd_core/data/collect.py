@@ -27,6 +27,7 @@ from el3dd_core.tasks.symbolic import TASK_NAMES, initial_states, is_valid_chain
 FRAMES_PER_EPISODE = 2000  # > 5 subtasks x 360 steps
 MAX_EPISODES = 10_000_000 // FRAMES_PER_EPISODE - 1
 FORMAT = "el3dd-collect/1"
+SEGMENT_ENDS = ("success", "skill")
 
 
 class CollectError(ValueError):
@@ -35,12 +36,26 @@ class CollectError(ValueError):
 
 @dataclass(frozen=True)
 class CollectConfig:
+    """episodes: recorded chains. seed: same seed, same data. chain_length: subtasks per chain (1..5).
+    subtask_steps: the expert's step budget per subtask (CALVIN's 360).
+    segment_end: where a subtask's annotation (and the expert's turn) ends. "success": on the step
+        before the oracle first sees the task done. "skill": the expert finishes its skill (the
+        whole slide, the release and the retreat) and the annotation covers it, as a CALVIN
+        teleoperator's window runs on past the moment of success; kept only where the oracle still
+        sees the task done at the skill's end, else the segment ends at success. Why it matters:
+        with "success" every demonstration stops exactly at the oracle's threshold (a drawer pushed
+        12 of the 12 cm asked), so a policy that stops a little short of its target fails.
+    """
+
     episodes: int
     seed: int = 0
     chain_length: int = 5
     subtask_steps: int = 360  # CALVIN's per-subtask budget
+    segment_end: str = "success"
 
     def __post_init__(self):
+        if self.segment_end not in SEGMENT_ENDS:
+            raise CollectError(f"--segment-end must be {' or '.join(SEGMENT_ENDS)}, got {self.segment_end!r}")
         if not 1 <= self.episodes <= MAX_EPISODES:
             raise CollectError(f"--episodes must be in 1..{MAX_EPISODES}, got {self.episodes}")
         if not 1 <= self.chain_length <= 5:
@@ -98,6 +113,7 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
         annotations = []
         for task in chain:
             start_snap, start_frame, done = env.snapshot(), frame, False
+            last_done = None  # the last frame whose action left the task done
             expert._gripper = env.gripper_action
             for steps, action in enumerate(expert.actions(task)):
                 if steps >= cfg.subtask_steps:
@@ -115,12 +131,13 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
                 frame += 1
                 obs, _, _, info = env.step(action)
                 if task in completed_tasks(start_snap, info["snapshot"], [task]):
-                    done = True
-                    break
+                    done, last_done = True, frame - 1
+                    if cfg.segment_end == "success":
+                        break
             if not done:
                 break
             sentence = TRAIN_INSTRUCTIONS[task][int(rng.integers(len(TRAIN_INSTRUCTIONS[task])))]
-            annotations.append({"task": task, "ann": sentence, "indx": [start_frame, frame - 1]})
+            annotations.append({"task": task, "ann": sentence, "indx": [start_frame, last_done]})
         meta = {"index": index, "start": first, "end": frame - 1, "initial_state": state, "chain": chain, "annotations": annotations}
         write_json(out / ".episodes" / f"ep_{index:06d}.json", meta)
         return meta
@@ -142,9 +159,11 @@ def check_out_dir(out: Path, cfg: CollectConfig) -> None:
         except json.JSONDecodeError as e:
             raise CollectError(f"{manifest}: not valid JSON ({e.msg})") from None
         if have.get("format") != FORMAT or have.get("seed") != cfg.seed or have.get("chain_length") != cfg.chain_length \
-                or have.get("subtask_steps") != cfg.subtask_steps:
+                or have.get("subtask_steps") != cfg.subtask_steps \
+                or have.get("segment_end", "success") != cfg.segment_end:
             raise CollectError(f"{out}: holds a different dataset ({manifest.name} says seed={have.get('seed')}, "
-                               f"chain_length={have.get('chain_length')}); choose another --out")
+                               f"chain_length={have.get('chain_length')}, segment_end={have.get('segment_end', 'success')}); "
+                               "choose another --out")
     elif out.exists() and any(out.iterdir()):
         raise CollectError(f"{out}: folder is not empty and holds no el3dd collect manifest; choose another --out")
 
