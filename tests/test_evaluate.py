@@ -168,6 +168,30 @@ def test_candidates_are_pinned_and_plan_the_medoid(tiny_policy, tmp_path):
     assert r["error"] is None and agent.plans == 1 and agent.last_plan.shape == (19, 4)
 
 
+def test_plan_pace_executes_as_many_poses_as_the_path_needs(tiny_policy, tmp_path):
+    from el3dd_core.evaluation.agents import RAD_PER_METRE, paced_indices
+
+    tcp = np.array([0.1, -0.2, 0.5, np.pi, 0.0, 0.3])
+    still = np.tile(tcp[3:], (19, 1))
+    line = tcp[:3] + np.linspace(0, 1, 20)[1:, None] * np.array([0.19, 0.0, 0.0])
+    assert paced_indices(tcp, line, still, None) == list(range(19))  # 3DDA: every pose, one per step
+    fast = paced_indices(tcp, line, still, 0.012)  # 19 cm at 1.2 cm per step: 16 steps
+    assert len(fast) == 16 and fast[-1] == 18 and fast == sorted(set(fast))
+    short = tcp[:3] + np.linspace(0, 1, 20)[1:, None] * np.array([0.0, 0.002, 0.0])
+    assert paced_indices(tcp, short, still, 0.012) == [18]  # a 2 mm plan: straight to its end
+    turn = np.tile(tcp[3:], (19, 1))
+    turn[:, 2] += np.linspace(0, 1, 20)[1:] * 0.06 * 4.5  # 0.27 rad in place: 5 steps at 0.06 rad per step
+    assert RAD_PER_METRE * 0.012 == pytest.approx(0.06) and len(paced_indices(tcp, np.tile(tcp[:3], (19, 1)), turn, 0.012)) == 5
+    cfg = EvalConfig(policy=str(tiny_policy), chains=1, step_budget=6, inference_steps=2, plan_pace=0.012)
+    assert cfg.pinned()["plan_pace"] == 0.012 and "plan_pace" not in EvalConfig(policy="random").pinned()
+    env = DeskEvalEnv()
+    agent = PolicyAgent(tiny_policy, env.cameras, inference_steps=2, plan_pace=10.0)  # every plan one step long
+    state, chain = evaluation_chains(1)[0]
+    r = run_chain(env, agent, 0, state, chain, EVAL_INSTRUCTIONS, 4)
+    env.close()
+    assert r["error"] is None and agent.plans == 4
+
+
 def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(tiny_policy / "final", bad)
@@ -192,6 +216,7 @@ def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     (["random", "--inference", "fast"], "inference must be"),
     (["random", "--candidates", "0"], "candidates must be"),
     (["random", "--shard", "x"], "--shard must look like"),
+    (["random", "--plan-pace", "0"], "--plan-pace must be a positive"),
 ])
 def test_cli_bad_input(tmp_path, args, problem):
     (tmp_path / "empty").mkdir()

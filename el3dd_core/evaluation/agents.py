@@ -29,7 +29,8 @@ class PolicyAgent:
     """A checkpoint written by ``el3dd train-ldm`` (its ``final``/``final_ema`` folder or the run)."""
 
     def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
-                 inference_steps: int | None = None, inference: str = "eager", candidates: int = 1):
+                 inference_steps: int | None = None, inference: str = "eager", candidates: int = 1,
+                 plan_pace: float | None = None):
         from el3dd_core.policy.inference import Policy
 
         if candidates < 1:
@@ -47,6 +48,9 @@ class PolicyAgent:
         if replan_every is not None and not 1 <= replan_every <= horizon:
             raise AgentError(f"--replan-every must be in 1..{horizon} (the policy plans {horizon} poses)")
         self.replan_every = replan_every or horizon
+        if plan_pace is not None and not plan_pace > 0:
+            raise AgentError(f"--plan-pace must be a positive distance per step in metres, got {plan_pace}")
+        self.plan_pace = plan_pace
         self.inference_steps = inference_steps
         self.plans = 0
         self.last_plan = None
@@ -74,9 +78,35 @@ class PolicyAgent:
                                       candidates=self.candidates)
             self.plans += 1
             self.last_plan = np.concatenate([out["xyz"], out["gripper"][:, None]], axis=1)
-            self.plan = [(out["xyz"][i], out["euler"][i], (float(out["gripper"][i]),))
-                         for i in range(self.replan_every)]
+            keep = paced_indices(np.asarray(obs["robot_obs"])[:6], out["xyz"][: self.replan_every],
+                                 out["euler"][: self.replan_every], self.plan_pace)
+            self.plan = [(out["xyz"][i], out["euler"][i], (float(out["gripper"][i]),)) for i in keep]
         return self.plan.pop(0)
+
+
+RAD_PER_METRE = 0.06 / 0.012  # the desk expert's top speeds: 0.06 rad and 0.012 m per step
+
+
+def paced_indices(tcp: np.ndarray, xyz: np.ndarray, euler: np.ndarray, pace: float | None) -> list[int]:
+    """Which of a plan's P poses to execute, one per env step (``--plan-pace``).
+
+    None: all of them (3DDA). A pace in metres per step: as many evenly spaced poses, the last always
+    among them, as the plan's path needs at that speed (and at ``RAD_PER_METRE`` times it in rotation).
+    Why: a plan is P poses whether it spans 20 cm or 2 mm, so one pose per step spends P steps on a
+    plan to a keypose the demonstrations reached in one or two; on the desk, policies ran out of the
+    step budget creeping (docs/benchmarks.md, desk quality, session 17).
+    """
+    n = len(xyz)
+    if pace is None or n == 0:
+        return list(range(n))
+    from scipy.spatial.transform import Rotation
+
+    pos = np.concatenate([tcp[None, :3], xyz], 0)
+    length = float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum())
+    rots = Rotation.from_euler("xyz", np.concatenate([tcp[None, 3:6], euler], 0))
+    angle = float((rots[1:] * rots[:-1].inv()).magnitude().sum())
+    k = int(min(n, max(1, np.ceil(length / pace), np.ceil(angle / (pace * RAD_PER_METRE)))))
+    return [int(round(i)) - 1 for i in np.linspace(n / k, n, k)]
 
 
 class ExpertAgent:
@@ -146,7 +176,7 @@ def resolve_policy_path(path: str | Path) -> Path:
 
 
 def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,
-               inference: str = "eager", candidates: int = 1):
+               inference: str = "eager", candidates: int = 1, plan_pace: float | None = None):
     """``spec``: expert | random | zero | a policy folder."""
     if spec == "expert":
         return ExpertAgent(env)
@@ -154,4 +184,4 @@ def make_agent(spec: str, env, replan_every: int | None = None, inference_steps:
         return RandomAgent()
     if spec == "zero":
         return ZeroAgent()
-    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference, candidates)
+    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference, candidates, plan_pace)

@@ -32,6 +32,8 @@ class EvalConfig:
     candidates: plans sampled per planning step; the medoid is executed (1: one sample, as 3DDA).
     inference: "eager" or "compiled" (``torch.compile`` of the denoiser: ~30 s to compile per
         worker, then faster steps; results match eager to rounding).
+    plan_pace: metres per env step at which a plan's poses are executed (None: one pose per step,
+        3DDA); see ``agents.paced_indices``.
     shard: (i, n): this process evaluates chains i, i+n, i+2n, ...
     record: chain indices whose every step is recorded for ``el3dd visualize``.
     """
@@ -46,6 +48,7 @@ class EvalConfig:
     candidates: int = 1
     inference: str = "eager"
     seed: int = 0
+    plan_pace: float | None = None
     shard: tuple[int, int] = (0, 1)
     record: tuple[int, ...] = ()
 
@@ -58,6 +61,8 @@ class EvalConfig:
             raise ValueError(f"chains must be in 1..1000 (CALVIN's protocol), got {self.chains}")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+        if self.plan_pace is not None and not self.plan_pace > 0:
+            raise ValueError(f"--plan-pace must be a positive distance per step in metres, got {self.plan_pace}")
         if self.step_budget < 1:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
         from el3dd_core.policy.inference import INFERENCE_MODES
@@ -81,6 +86,8 @@ class EvalConfig:
             d.pop("inference")
         if self.candidates == 1:
             d.pop("candidates")
+        if self.plan_pace is None:
+            d.pop("plan_pace")
         d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
         return d
 
@@ -126,7 +133,7 @@ def _init_worker(cfg: EvalConfig, threads: int) -> None:
     torch.set_num_threads(threads)
     env = make_env(cfg.env, cfg.calvin_config)
     _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference,
-                                                                   cfg.candidates),
+                                                                   cfg.candidates, cfg.plan_pace),
                    instructions=dict(EVAL_INSTRUCTIONS))
 
 
@@ -160,7 +167,7 @@ def check_agent(cfg: EvalConfig) -> None:
 
         try:
             PolicyAgent(resolve_policy_path(cfg.policy), ("static", "gripper") if cfg.env == "calvin" else DeskEvalEnv.cameras,
-                        cfg.replan_every, cfg.inference_steps)
+                        cfg.replan_every, cfg.inference_steps, plan_pace=cfg.plan_pace)
         except CheckpointError as e:
             raise AgentError(str(e)) from None
 
