@@ -41,8 +41,8 @@ class CollectConfig:
     segment_end: where a subtask's annotation (and the expert's turn) ends. "success": on the step
         before the oracle first sees the task done. "skill": the expert finishes its skill (the
         whole slide, the release and the retreat) and the annotation covers it, as a CALVIN
-        teleoperator's window runs on past the moment of success; kept only where the oracle still
-        sees the task done at the skill's end, else the segment ends at success. Why it matters:
+        teleoperator's window runs on past the moment of success; the annotation ends on the last
+        step after which the oracle still sees the task done. Why it exists:
         with "success" every demonstration stops exactly at the oracle's threshold (a drawer pushed
         12 of the 12 cm asked), so a policy that stops a little short of its target fails.
     """
