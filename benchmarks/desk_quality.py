@@ -55,6 +55,9 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=1,
                     help="Plans sampled per planning step, the medoid executed (el3dd evaluate --candidates); the "
                          "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
+    ap.add_argument("--plan-pace", type=float, default=None,
+                    help="Both policies' plans executed at this many metres per env step (el3dd evaluate --plan-pace; "
+                         "default: one pose per step, as 3DDA); their evaluations then go to WORK/eval-NAME-pM.")
     ap.add_argument("--backbone", default=None, choices=("cnn", "patch"),
                     help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
     ap.add_argument("--value-position", default=None, choices=("none", "relative"),
@@ -91,13 +94,14 @@ def main() -> None:
                                  + extra + resume)
     _run_all(train, env)
     trained = time.time()
-    suffix = f"-k{args.candidates}" if args.candidates > 1 else ""
+    suffix = (f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace:g}" if args.plan_pace else "")
+    pace = ["--plan-pace", str(args.plan_pace)] if args.plan_pace else []
     for name in ("el3dd", "baseline"):  # one after the other, two workers each
         policy = w / name / ("final_ema" if args.ema else "final")
         if not policy.exists():
             raise SystemExit(f"{policy}: missing; {w / name} was trained with another --ema (use a fresh --work)")
         _run_all([el3dd + ["evaluate", str(policy), "--chains", str(args.chains), "--workers", "2",
-                           "--candidates", str(args.candidates), "--out", str(w / f"eval-{name}{suffix}")]],
+                           "--candidates", str(args.candidates), "--out", str(w / f"eval-{name}{suffix}")] + pace],
                  dict(os.environ))
     bounds = args.bound_chains or args.chains
     for ref in ("expert", "random"):  # the bounds, one after the other, two workers each
@@ -108,7 +112,7 @@ def main() -> None:
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "instructions": args.instructions, "noise_draws": args.noise_draws,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
-              "candidates": args.candidates, "backbone": args.backbone or preset("desk-cpu").backbone,
+              "candidates": args.candidates, "plan_pace": args.plan_pace, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "bound_chains": bounds,

@@ -6,11 +6,12 @@ into its own folder under ``out`` and is skipped when its output is complete, or
 was interrupted, so running the demo again continues where it stopped.
 
 The time budget is split over the stages in fixed shares; the training stage is the one that
-absorbs it (``max_minutes``). On 2 cores, 30 minutes gives 16 episodes of data and 15 minutes of
-policy training. The episode count was set when rendering ran at ~8 frames/s per worker; since
-session 5 it runs at ~25, so collecting takes about a twelfth of the budget, not a quarter. More
-episodes did not help the policies (200 against 30 in the desk quality benchmark), so the count
-was kept and the demo simply finishes sooner.
+absorbs it (``max_minutes``). On 2 cores, 30 minutes gives 60 episodes of data (about 5 minutes of
+collecting) and 15 minutes of policy training. Why 60: until session 17 the demo collected 16
+episodes, about two demonstrations per task, because more data had not helped the policies of early
+sessions (200 episodes against 30); the hour's recipe since then (paraphrased instructions, four
+noise draws, paced execution) was measured on 200 episodes, and collecting is now cheap (~4.7 s per
+episode on two workers), so the demo spends the time the budget had left on data.
 """
 
 from __future__ import annotations
@@ -34,7 +35,13 @@ class DemoConfig:
     ema_decay: the policy evaluated is the exponential moving average of its weights (``final_ema``);
     0 evaluates the last weights. Why: at batch 8 the last weights are a noisy point of the
     optimisation (the keypose error of a 60-minute desk policy jumped between 77 and 110 mm from
-    one checkpoint to the next), and their average solved twice as many first subtasks (session 6)."""
+    one checkpoint to the next), and their average solved twice as many first subtasks (session 6).
+    observations / noise_draws: train-ldm's ``--observations`` (the VAE is trained on the same) and
+    ``--noise-draws``; "mixed" and 4 are the best desk hour's recipe (sessions 11 and 16).
+    plan_pace: metres per env step at which the evaluated plans are executed (``evaluate --plan-pace``);
+    None executes every pose of a plan, one per step, as 3DDA. Why 0.012: the desk expert's pace;
+    one pose per step made the desk policies creep (session 17: 23 % -> 49 % success@1 for one policy).
+    """
 
     minutes: float = 30.0
     workers: int = 2
@@ -45,7 +52,10 @@ class DemoConfig:
     train_minutes: float | None = None
     vae_steps: int = 4000
     chain_length: int = 5
-    ema_decay: float = 0.999
+    ema_decay: float = 0.9997
+    observations: str = "mixed"
+    noise_draws: int = 4
+    plan_pace: float | None = 0.012
 
     def __post_init__(self):
         if self.minutes <= 0:
@@ -54,8 +64,10 @@ class DemoConfig:
             raise ValueError("workers and chains must be >= 1")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.plan_pace is not None and not self.plan_pace > 0:
+            raise ValueError(f"plan_pace must be a positive distance per step in metres or None, got {self.plan_pace}")
         if self.episodes is None:  # see the module docstring
-            self.episodes = max(2, int(self.minutes * 0.27 * self.workers))
+            self.episodes = max(2, int(self.minutes * self.workers))
         if self.train_minutes is None:  # half of it on the policy
             self.train_minutes = self.minutes * 0.5
 
@@ -115,7 +127,7 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     # 3. trajectory VAE
     vae_dir = out / "vae"
     if not (vae_dir / "final" / "metrics.json").exists():
-        vcfg = VAETrainConfig(steps=cfg.vae_steps, val_every=0)
+        vcfg = VAETrainConfig(steps=cfg.vae_steps, val_every=0, observations=cfg.observations)
         tick = stage("train-vae", vcfg.steps)
         r = train_vae(out / "data", vae_dir, vcfg, resume=(vae_dir / "train_config.json").exists(),
                       on_step=lambda step, log: tick(1))
@@ -131,8 +143,9 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     if not (run / "final" / "model.safetensors").exists():
         tcfg = TrainConfig(steps=1_000_000, batch_size=8, val_every=500, checkpoint_every=500, seed=cfg.seed,
                            components=("sbert",), vae=str(vae_dir), max_minutes=cfg.train_minutes,
-                           ema_decay=cfg.ema_decay, memory_cache_gb=2.0,  # its ~600 samples fit in well under 1 GB
-                           instructions="paraphrases")
+                           ema_decay=cfg.ema_decay, memory_cache_gb=3.0,  # RAM for read samples (speed only)
+                           instructions="paraphrases", observations=cfg.observations,
+                           noise_draws=cfg.noise_draws)
         tick = stage("train-ldm", None)
         r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(), policy_config=preset("desk-cpu"),
                   on_step=lambda step, log: tick(1, loss=log["loss"]))
@@ -144,11 +157,13 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     if cfg.ema_decay and policy.name == "final":  # a demo folder trained before the EMA was on
         note(f"evaluate: {run} has no EMA weights (trained without them); evaluating its last weights")
     summary["policy"] = str(policy)
-    ecfg = EvalConfig(policy=str(policy), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,))
+    ecfg = EvalConfig(policy=str(policy), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,),
+                      plan_pace=cfg.plan_pace)
     tick = stage("evaluate", cfg.chains)
     res = evaluate(ecfg, out / "eval", workers=cfg.workers, on_chain=lambda r, extra: tick(1, avg_len=r["success"]))
     summary["results"] = {k: res[k] for k in ("chains", "success_rates", "avg_len", "errors")}
-    note(f"evaluate: {res['chains']} chains, avg len {res['avg_len']:.2f}, "
+    pace = f"plans executed at {cfg.plan_pace} m per step" if cfg.plan_pace else "every plan pose, one per step"
+    note(f"evaluate: {res['chains']} chains ({pace}), avg len {res['avg_len']:.2f}, "
          f"success@1 {100 * res['success_rates'][0]:.0f}%")
 
     # 6. a Rerun recording of chain 0

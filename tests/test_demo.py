@@ -24,6 +24,10 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     assert (tmp_path / "demo" / "chain_0000.rrd").exists() and s["results"]["chains"] == 2
     assert s["policy"] == str(tmp_path / "demo" / "policy" / "final_ema")  # the EMA weights are evaluated
     results = json.loads((tmp_path / "demo" / "eval" / "results.json").read_text())
+    # the best desk recipe reaches the stages: paced execution, mixed observations, four noise draws
+    assert json.loads((tmp_path / "demo" / "eval" / "eval_config.json").read_text())["plan_pace"] == 0.012
+    trained = json.loads((tmp_path / "demo" / "policy" / "train_config.json").read_text())["train"]
+    assert trained["observations"] == "mixed" and trained["noise_draws"] == 4
     stages.clear()
     again = run_demo(tmp_path / "demo", cfg, stage, notes.append)  # everything is done: nothing is redone
     assert "train-vae" not in stages and "train-ldm" not in stages and "visualize" not in stages
@@ -32,11 +36,14 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
 
 def test_demo_config_derives_the_budget():
     cfg = DemoConfig(minutes=30)
-    assert cfg.episodes == 16 and cfg.train_minutes == 15
+    assert cfg.episodes == 60 and cfg.train_minutes == 15
     with pytest.raises(ValueError, match="positive"):
         DemoConfig(minutes=0)
     with pytest.raises(ValueError, match="ema_decay"):
         DemoConfig(ema_decay=1.0)
+    with pytest.raises(ValueError, match="plan_pace"):
+        DemoConfig(plan_pace=0.0)
+    assert DemoConfig(plan_pace=None).plan_pace is None  # every pose, one per step (3DDA)
 
 
 def test_cli_refuses_a_bad_budget(tmp_path):
