@@ -64,6 +64,12 @@ class DemoConfig:
             raise ValueError("workers and chains must be >= 1")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        from el3dd_core.data.dataset import OBSERVATIONS
+
+        if self.observations not in OBSERVATIONS:  # checked here, not after minutes of collecting
+            raise ValueError(f"observations must be one of {', '.join(OBSERVATIONS)}, got {self.observations!r}")
+        if self.noise_draws < 1:
+            raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
         if self.plan_pace is not None and not self.plan_pace > 0:
             raise ValueError(f"plan_pace must be a positive distance per step in metres or None, got {self.plan_pace}")
         if self.episodes is None:  # see the module docstring

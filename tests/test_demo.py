@@ -44,6 +44,10 @@ def test_demo_config_derives_the_budget():
     with pytest.raises(ValueError, match="plan_pace"):
         DemoConfig(plan_pace=0.0)
     assert DemoConfig(plan_pace=None).plan_pace is None  # every pose, one per step (3DDA)
+    with pytest.raises(ValueError, match="observations must be one of"):
+        DemoConfig(observations="keypose")
+    with pytest.raises(ValueError, match="noise_draws"):
+        DemoConfig(noise_draws=0)
 
 
 def test_cli_refuses_a_bad_budget(tmp_path):
