@@ -3,8 +3,10 @@ baseline, trained on the same data for the same wall-clock budget, evaluated on 
 chains with held-out instructions; the scripted expert and a random policy as bounds.
 Targets (issue 7): EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg len >= 1.5 over 100 chains.
 
-The two policies train at the same time, one thread each, so that both get the same share of the
-machine; then each is evaluated with two workers.
+By default the two policies train at the same time, one thread each, so that both get the same share of
+the machine (`--training together`); `--training in-turn` trains each alone on both cores (two threads),
+one after the other, which buys each about 1.7x the steps of the same hour. Then each is evaluated with
+two workers.
 
     python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
 """
@@ -69,11 +71,15 @@ def main() -> None:
                     help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
     ap.add_argument("--noise-draws", type=int, default=1,
                     help="train-ldm --noise-draws of both policies (diffusion steps per observation and step).")
+    ap.add_argument("--training", default="together", choices=("together", "in-turn"),
+                    help="together: both policies at once, one thread each; in-turn: each alone on two threads, "
+                         "one after the other (twice the wall-clock time, each policy the whole machine).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
     w = args.work
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    threads = 1 if args.training == "together" else 2
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     t0 = time.time()
     if not (w / "vae" / "final" / "metrics.json").exists():
         vae_obs = args.vae_observations or args.observations
@@ -92,7 +98,11 @@ def main() -> None:
                                  + (["--backbone", args.backbone] if args.backbone else [])
                                  + (["--value-position", args.value_position] if args.value_position else [])
                                  + extra + resume)
-    _run_all(train, env)
+    if args.training == "together":
+        _run_all(train, env)
+    else:
+        for cmd in train:
+            _run_all([cmd], env)
     trained = time.time()
     suffix = (f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace:g}" if args.plan_pace else "")
     pace = ["--plan-pace", str(args.plan_pace)] if args.plan_pace else []
@@ -108,7 +118,7 @@ def main() -> None:
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
-              "threads_each": 1, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
+              "training": args.training, "threads_each": threads, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "instructions": args.instructions, "noise_draws": args.noise_draws,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
