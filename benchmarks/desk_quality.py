@@ -6,7 +6,8 @@ Targets (issue 7): EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg le
 By default the two policies train at the same time, one thread each, so that both get the same share of
 the machine (`--training together`); `--training in-turn` trains each alone on both cores (two threads),
 one after the other, which buys each about 1.7x the steps of the same hour. Then each is evaluated with
-two workers.
+two workers. `--policies el3dd` trains and evaluates only that one (the bounds still run); a later call
+with the same `--work` adds the other, since finished runs and evaluations are reused.
 
     python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
 """
@@ -74,8 +75,13 @@ def main() -> None:
     ap.add_argument("--training", default="together", choices=("together", "in-turn"),
                     help="together: both policies at once, one thread each; in-turn: each alone on two threads, "
                          "one after the other (twice the wall-clock time, each policy the whole machine).")
+    ap.add_argument("--policies", default="el3dd,baseline",
+                    help="Comma-separated policies to train and evaluate (el3dd, baseline); the bounds always run.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    names = [n.strip() for n in args.policies.split(",") if n.strip()]
+    if not names or any(n not in ("el3dd", "baseline") for n in names) or len(set(names)) != len(names):
+        ap.error(f"--policies {args.policies!r}: give el3dd and/or baseline, each once")
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
     w = args.work
     threads = 1 if args.training == "together" else 2
@@ -86,7 +92,7 @@ def main() -> None:
         _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", vae_obs]], dict(os.environ))
     train = []
     for name, extra in (("el3dd", ["--vae", str(w / "vae"), "--components", "sbert"]), ("baseline", [])):
-        if not (w / name / "final" / "model.safetensors").exists():
+        if name in names and not (w / name / "final" / "model.safetensors").exists():
             resume = ["--resume"] if (w / name / "train_config.json").exists() else []
             train.append(el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
                                   "--steps", str(args.steps), "--max-minutes", str(args.minutes), "--val-every", "1000",
@@ -106,7 +112,7 @@ def main() -> None:
     trained = time.time()
     suffix = (f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace:g}" if args.plan_pace else "")
     pace = ["--plan-pace", str(args.plan_pace)] if args.plan_pace else []
-    for name in ("el3dd", "baseline"):  # one after the other, two workers each
+    for name in names:  # one after the other, two workers each
         policy = w / name / ("final_ema" if args.ema else "final")
         if not policy.exists():
             raise SystemExit(f"{policy}: missing; {w / name} was trained with another --ema (use a fresh --work)")
@@ -129,7 +135,7 @@ def main() -> None:
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]
-    for name in ("el3dd", "baseline", "expert", "random"):
+    for name in names + ["expert", "random"]:
         r = json.loads((w / f"eval-{name}{suffix if name in ('el3dd', 'baseline') else ''}" / "results.json").read_text())
         row = {"success_rates": [round(x, 3) for x in r["success_rates"]], "avg_len": round(r["avg_len"], 3),
                "chains": r["chains"], "errors": r["errors"]}
@@ -141,9 +147,9 @@ def main() -> None:
             if vals:
                 row["last_validation"] = vals[-1]
         report["policies"][name] = row
-    e = report["policies"]["el3dd"]
     report["targets"] = {"success_at_1": 0.6, "avg_len": 1.5}
-    report["met"] = e["success_rates"][0] >= 0.6 and e["avg_len"] >= 1.5
+    e = report["policies"].get("el3dd")
+    report["met"] = None if e is None else e["success_rates"][0] >= 0.6 and e["avg_len"] >= 1.5
     emit(report, args.out)
 
 
