@@ -3,14 +3,46 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
 from pathlib import Path
 
 
+def machine() -> dict:
+    """What a report's timings were measured on. Machines of the same nominal type differ (session 20: a Xeon
+    without AMX trained the desk policy at a third of the steps per minute of session 19's), so every report
+    says which CPU it ran on."""
+    info = {"cpu": platform.processor() or platform.machine(), "logical_cpus": os.cpu_count()}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    for line in text.splitlines():
+        if line.startswith("model name"):
+            info["cpu"] = line.split(":", 1)[1].strip()
+        elif line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+            info["amx"] = bool({"amx_bf16", "amx_tile"} & flags)
+            info["avx512"] = "avx512f" in flags
+            break
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+    except ImportError:
+        pass
+    return info
+
+
 def emit(report: dict, out: Path | None) -> None:
+    """Print the report (with the machine it ran on) and, given ``out``, write it there atomically."""
+    report = {**report, "machine": report.get("machine") or machine()}
     text = json.dumps(report, indent=2)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text + "\n")
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(text + "\n")
+        tmp.replace(out)
     print(text)
 
 
