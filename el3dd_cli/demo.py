@@ -26,7 +26,9 @@ def demo(
         cfg = DemoConfig(minutes=minutes, workers=workers, chains=chains)
     except ValueError as e:
         fail(str(e))
-    console.print(f"el3dd demo: {cfg.episodes} episodes, ~{cfg.train_minutes:.0f} min of training, {cfg.chains} chains -> {out}")
+    fit = "" if cfg.train_minutes is not None else " (less on a machine slower than the budget assumes)"
+    console.print(f"el3dd demo: {cfg.episodes} episodes, up to {cfg.max_train_minutes:g} min of training{fit}, "
+                  f"{cfg.chains} chains -> {out}")
     with progress_bar() as progress:
         def stage(name: str, total: int | None):
             bar = progress.add_task(name, total=total, info="")

@@ -5,9 +5,12 @@ held-out CALVIN-protocol chains -> a Rerun recording of one evaluated chain. Eac
 into its own folder under ``out`` and is skipped when its output is complete, or resumed when it
 was interrupted, so running the demo again continues where it stopped.
 
-The time budget is split over the stages in fixed shares; the training stage is the one that
-absorbs it (``max_minutes``). On 2 cores, 30 minutes gives 60 episodes of data (about 5 minutes of
-collecting) and 15 minutes of policy training. Why 60: until session 17 the demo collected 16
+The budget fixes the data (two episodes per minute) and caps the policy's training at half of it;
+the training stage is the one that absorbs a slow machine: it gets what the budget leaves after the
+stages before it (as timed, across resumes) and an estimate of the evaluation's time, up to the cap.
+On 2 cores of the machine the demo was tuned on, 30 minutes gives 60 episodes of data (about 5 minutes of
+collecting) and the full 15 minutes of training; a CPU that collects at half that speed trains for less
+and still ends near 30 minutes. Why 60: until session 17 the demo collected 16
 episodes, about two demonstrations per task, because more data had not helped the policies of early
 sessions (200 episodes against 30); the hour's recipe since then (paraphrased instructions, four
 noise draws, paced execution) was measured on 200 episodes, and collecting is now cheap (~4.7 s per
@@ -17,6 +20,8 @@ episode on two workers), so the demo spends the time the budget had left on data
 from __future__ import annotations
 
 import json
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -30,8 +35,9 @@ PAPER_SBERT = "sentence-transformers/all-mpnet-base-v2"
 class DemoConfig:
     """minutes: the whole budget. workers: simulator processes for collect and evaluate.
     chains: evaluation chains (CALVIN's generator). step_budget: env steps per subtask.
-    episodes / train_minutes / vae_steps / chain_length: derived from the budget when None
-    (set them to shrink the demo, as the end-to-end test does).
+    episodes / vae_steps / chain_length: derived from the budget when None (set them to shrink the
+    demo, as the end-to-end test does). train_minutes: a fixed training time; None fits it to the budget
+    (``training_minutes``).
     ema_decay: the policy evaluated is the exponential moving average of its weights (``final_ema``);
     0 evaluates the last weights. Why: at batch 8 the last weights are a noisy point of the
     optimisation (the keypose error of a 60-minute desk policy jumped between 77 and 110 mm from
@@ -74,8 +80,26 @@ class DemoConfig:
             raise ValueError(f"plan_pace must be a positive distance per step in metres or None, got {self.plan_pace}")
         if self.episodes is None:  # see the module docstring
             self.episodes = max(2, int(self.minutes * self.workers))
-        if self.train_minutes is None:  # half of it on the policy
-            self.train_minutes = self.minutes * 0.5
+        if self.train_minutes is not None and not self.train_minutes > 0:
+            raise ValueError(f"train_minutes must be positive or None, got {self.train_minutes}")
+
+    def training_minutes(self, spent_s: float, collect_s_per_episode: float) -> float:
+        """The policy's training time: ``train_minutes`` when set, else what the budget leaves after
+        ``spent_s`` (the stages before training) and the evaluation's estimate, at most half the budget
+        and at least a minute. Why the estimate is 2 x a collected episode's seconds per chain: both are
+        the simulator's stepping on the same workers; session 18 measured 7.8 s per evaluated (paced) chain
+        against 4.5 s per collected episode. Plus 30 s for the recording."""
+        if self.train_minutes is not None:
+            return self.train_minutes
+        reserve_s = max(120.0, 2.0 * self.chains * collect_s_per_episode) + 30.0
+        left_min = (60 * self.minutes - spent_s - reserve_s) / 60
+        cap = self.max_train_minutes
+        return max(min(1.0, cap), min(cap, left_min))
+
+    @property
+    def max_train_minutes(self) -> float:
+        """At most half the budget goes to the policy: ``train_minutes`` when set."""
+        return self.train_minutes if self.train_minutes is not None else 0.5 * self.minutes
 
 
 def sentence_encoder() -> tuple[object, str]:
@@ -95,6 +119,19 @@ def sentence_encoder() -> tuple[object, str]:
             pass
     return load_sbert("minilm"), (f"S-BERT: {PAPER_SBERT} is not available offline; using the packaged "
                                   "all-MiniLM-L6-v2 (384-d) instead")
+
+
+@contextmanager
+def _timed(summary: dict, name: str, path: Path):
+    """Add this run's seconds of a stage to ``summary["stage_seconds"]``, interrupted or not, and save it,
+    so that a resumed demo still knows what the budget has spent."""
+    t0 = time.monotonic()
+    try:
+        yield
+    finally:
+        secs = summary.setdefault("stage_seconds", {})
+        secs[name] = round(secs.get(name, 0.0) + time.monotonic() - t0, 1)
+        write_json(path, summary)
 
 
 def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None], Callable], note: Callable[[str], None]) -> dict:
@@ -117,7 +154,8 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     ccfg = CollectConfig(episodes=cfg.episodes, seed=cfg.seed, chain_length=cfg.chain_length)
     check_out_dir(out / "raw", ccfg)
     tick = stage("collect", cfg.episodes)
-    s = collect(out / "raw", ccfg, workers=cfg.workers, on_episode=lambda meta: tick(1))
+    with _timed(summary, "collect", summary_path):
+        s = collect(out / "raw", ccfg, workers=cfg.workers, on_episode=lambda meta: tick(1))
     note(f"collect: {s['episodes']} expert episodes, {s['frames']} frames, {s['successful_subtasks']} annotated subtasks")
 
     # 2. preprocess with the sentence encoder
@@ -126,8 +164,9 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     from el3dd_core.data.calvin_split import read_segments, resolve_split
 
     tick = stage("preprocess", len(read_segments(resolve_split(out / "raw", "training"))))
-    meta = preprocess(out / "raw", out / "data", PreprocessConfig(), workers=cfg.workers,
-                      on_segment=lambda seg: tick(1), text_encoders=(encoder,))
+    with _timed(summary, "preprocess", summary_path):
+        meta = preprocess(out / "raw", out / "data", PreprocessConfig(), workers=cfg.workers,
+                          on_segment=lambda seg: tick(1), text_encoders=(encoder,))
     note(f"preprocess: {meta['segments']} segments, {meta['frames']} frames")
 
     # 3. trajectory VAE
@@ -135,8 +174,9 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     if not (vae_dir / "final" / "metrics.json").exists():
         vcfg = VAETrainConfig(steps=cfg.vae_steps, val_every=0, observations=cfg.observations)
         tick = stage("train-vae", vcfg.steps)
-        r = train_vae(out / "data", vae_dir, vcfg, resume=(vae_dir / "train_config.json").exists(),
-                      on_step=lambda step, log: tick(1))
+        with _timed(summary, "train-vae", summary_path):
+            r = train_vae(out / "data", vae_dir, vcfg, resume=(vae_dir / "train_config.json").exists(),
+                          on_step=lambda step, log: tick(1))
         summary["vae"] = r["validation"]
     else:
         summary["vae"] = json.loads((vae_dir / "final" / "metrics.json").read_text())["validation"]
@@ -147,14 +187,22 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     # 4. the EL3DD policy: latent diffusion + sbert (LSeg needs its checkpoint, which the demo cannot download)
     run = out / "policy"
     if not (run / "final" / "model.safetensors").exists():
+        secs = summary.get("stage_seconds", {})
+        if "train_minutes" not in summary:  # fixed when training first starts; a resume keeps it
+            before = sum(secs.get(k, 0.0) for k in ("collect", "preprocess", "train-vae"))
+            summary["train_minutes"] = round(cfg.training_minutes(before, secs.get("collect", 0.0) / cfg.episodes), 2)
+            write_json(summary_path, summary)
+        left = max(0.05, summary["train_minutes"] - secs.get("train-ldm", 0.0) / 60)  # a resume trains the rest
+        note(f"train-ldm: {left:.1f} of {summary['train_minutes']:.1f} minutes of training left in the budget")
         tcfg = TrainConfig(steps=1_000_000, batch_size=8, val_every=500, checkpoint_every=500, seed=cfg.seed,
-                           components=("sbert",), vae=str(vae_dir), max_minutes=cfg.train_minutes,
+                           components=("sbert",), vae=str(vae_dir), max_minutes=left,
                            ema_decay=cfg.ema_decay, memory_cache_gb=3.0,  # RAM for read samples (speed only)
                            instructions="paraphrases", observations=cfg.observations,
                            noise_draws=cfg.noise_draws)
         tick = stage("train-ldm", None)
-        r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(), policy_config=preset("desk-cpu"),
-                  on_step=lambda step, log: tick(1, loss=log["loss"]))
+        with _timed(summary, "train-ldm", summary_path):
+            r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(),
+                      policy_config=preset("desk-cpu"), on_step=lambda step, log: tick(1, loss=log["loss"]))
         summary["train_steps"] = r["step"]
     note(f"train-ldm: EL3DD (latent diffusion + sbert), desk-cpu, {summary.get('train_steps', '?')} steps")
 
@@ -166,7 +214,8 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     ecfg = EvalConfig(policy=str(policy), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,),
                       plan_pace=cfg.plan_pace)
     tick = stage("evaluate", cfg.chains)
-    res = evaluate(ecfg, out / "eval", workers=cfg.workers, on_chain=lambda r, extra: tick(1, avg_len=r["success"]))
+    with _timed(summary, "evaluate", summary_path):
+        res = evaluate(ecfg, out / "eval", workers=cfg.workers, on_chain=lambda r, extra: tick(1, avg_len=r["success"]))
     summary["results"] = {k: res[k] for k in ("chains", "success_rates", "avg_len", "errors")}
     pace = f"plans executed at {cfg.plan_pace} m per step" if cfg.plan_pace else "every plan pose, one per step"
     note(f"evaluate: {res['chains']} chains ({pace}), avg len {res['avg_len']:.2f}, "
@@ -177,7 +226,8 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     if not rrd.exists():
         ep = open_episode(out / "eval" / "recordings" / "chain_0000.h5")
         tick = stage("visualize", ep.num_frames)
-        visualize(ep, VisualizeConfig(point_stride=8), save=rrd, on_frame=lambda t: tick(1))
+        with _timed(summary, "visualize", summary_path):
+            visualize(ep, VisualizeConfig(point_stride=8), save=rrd, on_frame=lambda t: tick(1))
     note(f"visualize: {rrd} (open it with: rerun {rrd})")
     summary.update(out=str(out), minutes=cfg.minutes, episodes=cfg.episodes, recording=str(rrd))
     write_json(summary_path, summary)

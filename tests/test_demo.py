@@ -28,6 +28,9 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "demo" / "eval" / "eval_config.json").read_text())["plan_pace"] == 0.012
     trained = json.loads((tmp_path / "demo" / "policy" / "train_config.json").read_text())["train"]
     assert trained["observations"] == "mixed" and trained["noise_draws"] == 4
+    spent = json.loads((tmp_path / "demo" / "demo.json").read_text())
+    assert set(spent["stage_seconds"]) == {"collect", "preprocess", "train-vae", "train-ldm", "evaluate", "visualize"}
+    assert spent["train_minutes"] == 0.1
     stages.clear()
     again = run_demo(tmp_path / "demo", cfg, stage, notes.append)  # everything is done: nothing is redone
     assert "train-vae" not in stages and "train-ldm" not in stages and "visualize" not in stages
@@ -36,7 +39,16 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
 
 def test_demo_config_derives_the_budget():
     cfg = DemoConfig(minutes=30)
-    assert cfg.episodes == 60 and cfg.train_minutes == 15
+    assert cfg.episodes == 60 and cfg.train_minutes is None and cfg.max_train_minutes == 15
+    # session 18's machine: collect 4.5 s per episode, 5.7 minutes before training -> the whole 15 minutes
+    assert cfg.training_minutes(5.7 * 60, 4.5) == 15
+    # a machine at half the speed: 11.4 minutes spent, 9 s per episode -> 30 - 11.4 - (6 + 0.5) = 12.1 minutes
+    assert cfg.training_minutes(11.4 * 60, 9.0) == pytest.approx(12.1)
+    assert cfg.training_minutes(29 * 60, 9.0) == 1.0  # overspent: a minute, so that there is a policy at all
+    assert DemoConfig(minutes=1).training_minutes(0.0, 1.0) == 0.5  # never above half the budget
+    assert DemoConfig(minutes=30, train_minutes=3).training_minutes(29 * 60, 9.0) == 3  # fixed: kept
+    with pytest.raises(ValueError, match="train_minutes"):
+        DemoConfig(train_minutes=0)
     with pytest.raises(ValueError, match="positive"):
         DemoConfig(minutes=0)
     with pytest.raises(ValueError, match="ema_decay"):
@@ -57,3 +69,14 @@ def test_cli_refuses_a_bad_budget(tmp_path):
 
     res = CliRunner().invoke(app, ["demo", "--minutes", "0", "--out", str(tmp_path / "d")])
     assert res.exit_code == 1 and "positive" in res.output and "Traceback" not in res.output
+
+
+def test_an_interrupted_stage_still_counts_against_the_budget(tmp_path):
+    from el3dd_core.demo import _timed
+
+    path, summary = tmp_path / "demo.json", {"stage_seconds": {"train-ldm": 60.0}}
+    with pytest.raises(KeyboardInterrupt):
+        with _timed(summary, "train-ldm", path):
+            raise KeyboardInterrupt
+    saved = json.loads(path.read_text())["stage_seconds"]["train-ldm"]
+    assert 60.0 <= saved < 61.0  # added to what an earlier run had spent, and saved for the resume
