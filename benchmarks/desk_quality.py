@@ -6,7 +6,7 @@ Targets (issue 7): EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg le
 By default the two policies train at the same time, one thread each, so that both get the same share of
 the machine (`--training together`); `--training in-turn` trains each alone on both cores (two threads),
 one after the other, which buys each about 1.7x the steps of the same hour. Then each is evaluated with
-two workers. `--policies el3dd` trains and evaluates only that one (the bounds still run); a later call
+two workers. `--policies el3dd` trains and evaluates only that one (`--bounds skip`: without the bounds); a later call
 with the same `--work` adds the other, since finished runs and evaluations are reused.
 
     python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
@@ -76,7 +76,10 @@ def main() -> None:
                     help="together: both policies at once, one thread each; in-turn: each alone on two threads, "
                          "one after the other (twice the wall-clock time, each policy the whole machine).")
     ap.add_argument("--policies", default="el3dd,baseline",
-                    help="Comma-separated policies to train and evaluate (el3dd, baseline); the bounds always run.")
+                    help="Comma-separated policies to train and evaluate (el3dd, baseline).")
+    ap.add_argument("--bounds", default="run", choices=("run", "skip"),
+                    help="run: evaluate the scripted expert and random policy as bounds; skip: leave them out of the "
+                         "report (they do not depend on the policies, and cost as much as a policy's evaluation).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     names = [n.strip() for n in args.policies.split(",") if n.strip()]
@@ -120,7 +123,8 @@ def main() -> None:
                            "--candidates", str(args.candidates), "--out", str(w / f"eval-{name}{suffix}")] + pace],
                  dict(os.environ))
     bounds = args.bound_chains or args.chains
-    for ref in ("expert", "random"):  # the bounds, one after the other, two workers each
+    refs = ["expert", "random"] if args.bounds == "run" else []
+    for ref in refs:  # the bounds, one after the other, two workers each
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
@@ -131,11 +135,11 @@ def main() -> None:
               "candidates": args.candidates, "plan_pace": args.plan_pace, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
-              "chains": args.chains, "bound_chains": bounds,
+              "chains": args.chains, "bound_chains": bounds if refs else None,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]
-    for name in names + ["expert", "random"]:
+    for name in names + refs:
         r = json.loads((w / f"eval-{name}{suffix if name in ('el3dd', 'baseline') else ''}" / "results.json").read_text())
         row = {"success_rates": [round(x, 3) for x in r["success_rates"]], "avg_len": round(r["avg_len"], 3),
                "chains": r["chains"], "errors": r["errors"]}
