@@ -34,6 +34,17 @@ def _run_all(cmds: list[list[str]], env: dict) -> None:
             raise SystemExit(f"{' '.join(c)} failed:\n{err[-2000:]}")
 
 
+def chain_successes(folder: Path) -> list[int]:
+    """Subtasks solved in each chain, by chain index: what a later session needs to pair its policy with
+    this one on the same chains (an exact McNemar test) after the evaluation folders are gone."""
+    done = {}
+    for f in sorted(folder.glob("chains-*.jsonl")):
+        for line in f.read_text().splitlines():
+            rec = json.loads(line)
+            done[rec["index"]] = rec["success"]
+    return [done[i] for i in sorted(done)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
@@ -140,9 +151,10 @@ def main() -> None:
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]
     for name in names + refs:
-        r = json.loads((w / f"eval-{name}{suffix if name in ('el3dd', 'baseline') else ''}" / "results.json").read_text())
+        folder = w / f"eval-{name}{suffix if name in ('el3dd', 'baseline') else ''}"
+        r = json.loads((folder / "results.json").read_text())
         row = {"success_rates": [round(x, 3) for x in r["success_rates"]], "avg_len": round(r["avg_len"], 3),
-               "chains": r["chains"], "errors": r["errors"]}
+               "chains": r["chains"], "errors": r["errors"], "chain_successes": chain_successes(folder)}
         hist = w / name / "checkpoints" / "latest"
         if hist.exists():
             state = json.loads((w / name / "checkpoints" / hist.read_text().strip() / "trainer_state.json").read_text())

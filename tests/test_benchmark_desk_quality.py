@@ -17,3 +17,14 @@ def test_bad_policies_are_refused_before_any_work(tmp_path, policies):
     assert r.returncode == 2
     assert "--policies" in r.stderr and "el3dd and/or baseline" in r.stderr
     assert not work.exists()
+
+
+def test_chain_successes_are_listed_by_chain_index(tmp_path, monkeypatch):
+    import importlib
+    import json
+
+    monkeypatch.syspath_prepend(str(SCRIPT.parent))
+    bench = importlib.import_module("desk_quality")
+    rows = [{"index": i, "success": s} for i, s in ((2, 0), (0, 3), (1, 1))]
+    (tmp_path / "chains-0-of-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.chain_successes(tmp_path) == [3, 1, 0]
