@@ -37,11 +37,9 @@ def _run_all(cmds: list[list[str]], env: dict) -> None:
 def chain_successes(folder: Path) -> list[int]:
     """Subtasks solved in each chain, by chain index: what a later session needs to pair its policy with
     this one on the same chains (an exact McNemar test) after the evaluation folders are gone."""
-    done = {}
-    for f in sorted(folder.glob("chains-*.jsonl")):
-        for line in f.read_text().splitlines():
-            rec = json.loads(line)
-            done[rec["index"]] = rec["success"]
+    from el3dd_core.evaluation.results import read_chains
+
+    done = {rec["index"]: rec["success"] for f in sorted(folder.glob("chains-*.jsonl")) for rec in read_chains(f)}
     return [done[i] for i in sorted(done)]
 
 
