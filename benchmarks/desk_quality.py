@@ -81,6 +81,8 @@ def main() -> None:
                     help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
     ap.add_argument("--noise-draws", type=int, default=1,
                     help="train-ldm --noise-draws of both policies (diffusion steps per observation and step).")
+    ap.add_argument("--compile", default="eager", choices=("eager", "compiled"),
+                    help="train-ldm --compile of both policies (torch.compile of the training step).")
     ap.add_argument("--training", default="together", choices=("together", "in-turn"),
                     help="together: both policies at once, one thread each; in-turn: each alone on two threads, "
                          "one after the other (twice the wall-clock time, each policy the whole machine).")
@@ -112,7 +114,7 @@ def main() -> None:
                                   "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
                                   "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
                                   "--observations", args.observations, "--instructions", args.instructions,
-                                  "--noise-draws", str(args.noise_draws)]
+                                  "--noise-draws", str(args.noise_draws), "--compile", args.compile]
                                  + (["--backbone", args.backbone] if args.backbone else [])
                                  + (["--value-position", args.value_position] if args.value_position else [])
                                  + extra + resume)
@@ -139,7 +141,7 @@ def main() -> None:
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
               "training": args.training, "threads_each": threads, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
-              "instructions": args.instructions, "noise_draws": args.noise_draws,
+              "instructions": args.instructions, "noise_draws": args.noise_draws, "compile": args.compile,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "plan_pace": args.plan_pace, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,

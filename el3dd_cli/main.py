@@ -178,6 +178,9 @@ def train_ldm(
                                           "(any training sentence of its task, from the dataset's paraphrases.json)."),
     noise_draws: int = typer.Option(1, "--noise-draws",
                                     help="Diffusion steps per observation and training step, from one scene encoding (3DDA: 1)."),
+    compile_mode: str = typer.Option("eager", "--compile",
+                                     help="eager, or compiled (torch.compile of the training step: faster per step; "
+                                          "the first step compiles, minutes on a CPU without inductor's cache)."),
     proprio: str = typer.Option(None, "--proprio",
                                 help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
     backbone: str = typer.Option(None, "--backbone",
@@ -221,7 +224,7 @@ def train_ldm(
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
                           feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,
                           augment=augment, memory_cache_gb=memory_cache_gb, instructions=instructions,
-                          noise_draws=noise_draws)
+                          noise_draws=noise_draws, compile=compile_mode)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:

@@ -389,3 +389,47 @@ def test_rank_slices_of_noise_draws_average_to_the_global_batch(h5data):
         parts.append(grads(_collate(ds, idx[sl]), tuple(x[nsl] for x in noise)))
     for i, g in enumerate(full):
         torch.testing.assert_close(g, sum(p[i] for p in parts) / 3, atol=2e-6, rtol=1e-4)
+
+
+def test_compiled_training_matches_eager(h5data, tmp_path):
+    """``compile="compiled"`` (torch.compile of the training step) learns what eager learns, to rounding,
+    and a run resumes in either mode."""
+    from torch._dynamo.utils import counters
+
+    eager = train(h5data, tmp_path / "eager", _cfg(steps=3, val_every=0), policy_config=PolicyConfig(**TINY))
+    counters.clear()
+    train(h5data, tmp_path / "compiled", _cfg(steps=2, val_every=0, compile="compiled"), policy_config=PolicyConfig(**TINY))
+    assert counters["stats"]["unique_graphs"] > 0  # it did compile
+    compiled = train(h5data, tmp_path / "compiled", _cfg(steps=3, val_every=0), resume=True, policy_config=PolicyConfig(**TINY))
+    assert eager["step"] == compiled["step"] == 3
+    a = load_file(str(tmp_path / "eager" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "compiled" / "final" / "model.safetensors"))
+    assert set(a) == set(b)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+    start = load_file(str(tmp_path / "compiled" / "checkpoints" / "step_00000002" / "model.safetensors"))
+    assert any(not torch.equal(start[k], b[k]) for k in b)  # the resumed step moved the weights
+    with pytest.raises(ValueError, match="compile must be"):
+        TrainConfig(compile="fast")
+
+
+def test_samples_resized_to_the_model_equal_the_policy_resizing_a_batch(h5data):
+    """``model_image_size`` resizes each sample as ``prepare_inputs`` resizes a batch, bit for bit, and
+    the memory cache then keeps the smaller frames."""
+    from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+    from el3dd_core.policy.modeling import DiffuserActor
+    from el3dd_core.training.train_policy import _collate
+
+    full = EpisodeDataset(h5data, DatasetConfig(memory_cache_gb=1))
+    small = EpisodeDataset(h5data, DatasetConfig(memory_cache_gb=1, model_image_size=TINY["image_size"]))
+    idx = list(range(0, len(full), max(1, len(full) // 5)))[:5]
+    a, b = _collate(full, idx), _collate(small, idx)
+    assert b["rgb"].shape[-1] == b["pcd"].shape[-1] == TINY["image_size"] < a["rgb"].shape[-1]
+    model = DiffuserActor(PolicyConfig(**TINY, text_dim=4))
+    grip, text = a["curr_gripper"], torch.zeros(len(idx), 4)
+    ia, ib = model.prepare_inputs(a["pcd"], grip, text, rgb=a["rgb"]), model.prepare_inputs(b["pcd"], grip, text, rgb=b["rgb"])
+    assert torch.equal(ia["rgb"], ib["rgb"]) and torch.equal(ia["pcd"], ib["pcd"])
+    (nf, bytes_full), (ns, bytes_small) = full.memory_cached, small.memory_cached
+    assert nf == ns == len(idx) and bytes_small * (a["rgb"].shape[-1] / TINY["image_size"]) ** 2 == pytest.approx(bytes_full)
+    with pytest.raises(ValueError, match="model_image_size"):
+        DatasetConfig(model_image_size=0)

@@ -51,6 +51,11 @@ class DatasetConfig:
         sentence, so with "recorded" a task's samples see only the few sentences its segments drew,
         and a desk policy solved 13 of 40 first subtasks given a training sentence but 2 of 40 given
         the held-out one (docs/benchmarks.md, session 15): it had learnt the sentences, not the task.
+    model_image_size: the policy's input side (``PolicyConfig.image_size``): images and points are
+        resized to it here, by the same interpolation the policy applies to larger inputs (per sample;
+        it gives what the batched call gives, bit for bit), instead of in every training step. Why:
+        the memory cache then keeps samples at that size, a desk-cpu frame in 0.44 MB instead of
+        1.2 MB at the 160 px crop, so the same RAM holds 2.8x the frames. None = the crop's size.
     memory_cache_gb: keep the finished images and points of up to this many GB of samples in RAM
         (0 = off), so that each sample is read, decompressed and lifted once rather than once per
         draw: the training loop reads on its own thread, and on a 2-core machine that is about a
@@ -69,8 +74,11 @@ class DatasetConfig:
     observations: str = "keyposes"
     memory_cache_gb: float = 0.0
     instructions: str = "recorded"
+    model_image_size: int | None = None
 
     def __post_init__(self):
+        if self.model_image_size is not None and self.model_image_size < 1:
+            raise ValueError(f"model_image_size must be >= 1 (or None), got {self.model_image_size}")
         if self.instructions not in INSTRUCTIONS:
             raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
@@ -266,6 +274,17 @@ class EpisodeDataset(torch.utils.data.Dataset):
                     for lv in c.attrs["levels"]}
         return None, torch.stack(ptss), features
 
+    def _to_model_size(self, rgb, pts):
+        """Images (bilinear) and points (nearest) at ``model_image_size``, as ``DiffuserActor.prepare_inputs``
+        resizes a batch."""
+        size = self.cfg.model_image_size
+        if size is None or pts.shape[-1] == size:
+            return rgb, pts
+        pts = F.interpolate(pts, size=(size, size), mode="nearest")
+        if rgb is not None:
+            rgb = F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False)
+        return rgb, pts
+
     def _keep(self, key: tuple[int, int], rgb, pts, features) -> None:
         tensors = [t for t in (rgb, pts, *(features or {}).values()) if t is not None]
         size = sum(t.numel() * t.element_size() for t in tensors)
@@ -287,7 +306,8 @@ class EpisodeDataset(torch.utils.data.Dataset):
             rgb, pts, features = self._observation(data, small, s)
             if self.cfg.augment == "rescale":
                 rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
-            elif self._memory_limit:
+            rgb, pts = self._to_model_size(rgb, pts)
+            if self.cfg.augment == "none" and self._memory_limit:
                 self._keep((fi, s), rgb, pts, features)
         if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
             j = small["targets"][s]

@@ -29,6 +29,9 @@ from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.checkpoint import load_optimizer, make_optimizer, resume_point, save_checkpoint
 
 
+COMPILE_MODES = ("eager", "compiled")
+
+
 @dataclass
 class TrainConfig:
     """lr/weight_decay: AdamW's peak learning rate and weight decay.
@@ -59,6 +62,12 @@ class TrainConfig:
     noise_draws: diffusion steps (and noises) per observation and training step, all denoised from
         one pass of the scene encoder (``DiffuserActor.compute_loss`` says why); 1 is 3DDA's recipe.
         A step then costs the encoder once and the denoiser ``noise_draws`` times.
+    compile: "eager" or "compiled": the training loss (forward and backward) through ``torch.compile``.
+        Why: a desk-cpu step is hundreds of small kernels, and fusing them made a step 1.35x faster on
+        a 2-core CPU (docs/benchmarks.md, session 21). The first step compiles: about 4 minutes on a
+        2-core CPU with a cold cache, 10-20 s from inductor's on-disk cache; ``max_minutes`` counts it.
+        The loss matches eager to float rounding, not bit for bit, so a run resumed in another mode
+        continues on weights within rounding of the uninterrupted run's.
     """
 
     preset: str = "desk-cpu"
@@ -85,8 +94,11 @@ class TrainConfig:
     memory_cache_gb: float = 0.0
     instructions: str = "recorded"
     noise_draws: int = 1
+    compile: str = "eager"
 
     def __post_init__(self):
+        if self.compile not in COMPILE_MODES:
+            raise ValueError(f"compile must be one of {', '.join(map(repr, COMPILE_MODES))}, got {self.compile!r}")
         if self.noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
         if self.instructions not in INSTRUCTIONS:
@@ -231,9 +243,10 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         embeddings = (text, sbert) if sbert != text else (text,)
     sbert_key = f"text_{sbert}" if sbert else None
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
+    pcfg = policy_config or preset(cfg.preset)
     dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache,
                          observations=cfg.observations, memory_cache_gb=cfg.memory_cache_gb,
-                         instructions=cfg.instructions)
+                         instructions=cfg.instructions, model_image_size=pcfg.image_size)
     from el3dd_core.data.embeddings import read_encoder_spec
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
@@ -243,14 +256,14 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     if sbert:
         processor.update(sbert_embedding=sbert, sbert_encoder=read_encoder_spec(data / "embeddings" / f"{sbert}.h5"))
     train_ds = EpisodeDataset(data, dcfg, files=train_files, seed=cfg.seed)
-    val_ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings, feature_cache=cfg.feature_cache), files=val_files)
+    val_ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings, feature_cache=cfg.feature_cache,
+                                                model_image_size=pcfg.image_size), files=val_files)
     if len(train_ds) == 0:
         raise DataError(f"{data}: no training samples")
 
     run_cfg_path = run / "train_config.json"
     ckpt = resume_point(run, resume)
 
-    pcfg = policy_config or preset(cfg.preset)
     if ("lseg" in cfg.components) != (pcfg.backbone == "lseg"):
         raise ValueError("the lseg component is the lseg backbone: give both or neither "
                          f"(components {list(cfg.components)}, backbone {pcfg.backbone!r})")
@@ -313,6 +326,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model)
+    if cfg.compile == "compiled":  # validation and the saved policy use ``model`` itself, uncompiled
+        net = torch.compile(net, dynamic=False)
     per_rank = cfg.batch_size // world
 
     def checkpoint(step: int) -> None:
