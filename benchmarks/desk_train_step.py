@@ -12,8 +12,15 @@ trains two policies at once, one thread each.
         --out benchmarks/results/desk_train_step_noise_draws.json
 
 A variant with K noise draws is reported under ``"patch"`` (K = 1) or ``"patch/draws=K"``; its
-``step_ms_per_sample`` is per observation (each with K diffusion steps). The optimizer is el3dd's
-(fused AdamW, ``make_optimizer``).
+``step_ms_per_sample`` is per observation (each with K diffusion steps). ``--compile eager,compiled``
+also times each variant through ``torch.compile`` (``train-ldm --compile compiled``), reported with
+``"/compiled"`` appended; its compile happens in the untimed first round.
+
+    python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8 --backbones patch --noise-draws 4 \
+        --threads 2 --compile eager,compiled --out benchmarks/results/desk_train_step_compile.json
+
+Samples are read as ``train-ldm`` reads them, resized to the policy's input size in the dataset (since
+session 21; before, the step resized them). The optimizer is el3dd's (fused AdamW, ``make_optimizer``).
 
 The memory-cache rows read the same samples twice and time the second pass, so they show a
 cache that holds the whole set; the disk rows first open every file and read its small arrays,
@@ -47,6 +54,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--backbones", default="cnn,patch", help="Comma list of desk-cpu image backbones to time.")
     ap.add_argument("--noise-draws", default="1", help="Comma list of noise draws per observation.")
+    ap.add_argument("--compile", default="eager", help="Comma list of eager, compiled.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -55,13 +63,18 @@ def main() -> None:
     if sbert is None:
         raise SystemExit(f"{args.data}: no S-BERT embedding (preprocess with --sbert-model)")
     files = split_files(meta["files"], 0.1)[0]
-    disk = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,)), files=files)
-    ram = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,), memory_cache_gb=64), files=files)
+    size = preset("desk-cpu").image_size
+    disk = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,), model_image_size=size), files=files)
+    ram = EpisodeDataset(args.data, DatasetConfig(embeddings=(sbert,), memory_cache_gb=64, model_image_size=size), files=files)
     key = f"text_{sbert}"
     draws = [int(k) for k in args.noise_draws.split(",")]
-    variants = {(name if k == 1 else f"{name}/draws={k}"): (name, k) for name in args.backbones.split(",") for k in draws}
+    modes = args.compile.split(",")
+    if any(m not in ("eager", "compiled") for m in modes):
+        raise SystemExit(f"--compile {args.compile!r}: give eager and/or compiled")
+    variants = {(name if k == 1 else f"{name}/draws={k}") + ("/compiled" if m == "compiled" else ""): (name, k, m)
+                for name in args.backbones.split(",") for k in draws for m in modes}
     backbones = list(variants)
-    models, opts = {}, {}
+    models, opts, nets = {}, {}, {}
     for name in backbones:  # the same batches time every variant, interleaved: a fair same-run comparison
         cfg = preset("desk-cpu")
         cfg.backbone = variants[name][0]
@@ -71,11 +84,12 @@ def main() -> None:
         cfg.__post_init__()
         torch.manual_seed(0)
         models[name] = DiffuserActor(cfg).train()
+        nets[name] = torch.compile(models[name], dynamic=False) if variants[name][2] == "compiled" else models[name]
         opts[name] = make_optimizer([p for p in models[name].parameters() if p.requires_grad], 3e-4, 5e-3)
     for fi in range(len(disk.files)):  # open every file once, as a long run has
         disk._file(fi)
     g = torch.Generator().manual_seed(0)
-    report = {"benchmark": "desk_train_step", "data": str(args.data), "threads": args.threads,
+    report = {"benchmark": "desk_train_step", "data": str(args.data), "threads": args.threads, "compile": modes,
               "preset": "desk-cpu", "diffusion": "latent + sbert", "samples": len(disk), "backbones": {}}
     for b in (int(x) for x in args.batches.split(",")):
         load_disk, load_ram, step = [], [], {name: [] for name in backbones}
@@ -91,7 +105,7 @@ def main() -> None:
             noise = {k: models[backbones[0]].draw_noise(b, g, k) for k in draws}
             for name in backbones:
                 t = time.perf_counter()
-                out = models[name](batch, key, noise[variants[name][1]], key)
+                out = nets[name](batch, key, noise[variants[name][1]], key)
                 opts[name].zero_grad(set_to_none=True)
                 out["loss"].backward()
                 opts[name].step()
