@@ -63,8 +63,8 @@ class TrainConfig:
         one pass of the scene encoder (``DiffuserActor.compute_loss`` says why); 1 is 3DDA's recipe.
         A step then costs the encoder once and the denoiser ``noise_draws`` times.
     compile: "eager" or "compiled": the training loss (forward and backward) through ``torch.compile``.
-        Why: a desk-cpu step is hundreds of small kernels, and fusing them made a step 1.35x faster on
-        a 2-core CPU (docs/benchmarks.md, session 21). The first step compiles: about 4 minutes on a
+        Why: a desk-cpu step is hundreds of small kernels, and fusing them made a step 1.25-1.35x faster
+        on a 2-core CPU (docs/benchmarks.md, session 21). The first step compiles: about 4 minutes on a
         2-core CPU with a cold cache, 10-20 s from inductor's on-disk cache; ``max_minutes`` counts it.
         The loss matches eager to float rounding, not bit for bit, so a run resumed in another mode
         continues on weights within rounding of the uninterrupted run's.
