@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from el3dd_core.policy.configuration import preset
+from el3dd_core.training.train_policy import COMPILE_MODES
 from report import emit
 
 
@@ -81,7 +82,7 @@ def main() -> None:
                     help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
     ap.add_argument("--noise-draws", type=int, default=1,
                     help="train-ldm --noise-draws of both policies (diffusion steps per observation and step).")
-    ap.add_argument("--compile", default="eager", choices=("eager", "compiled"),
+    ap.add_argument("--compile", default="eager", choices=COMPILE_MODES,
                     help="train-ldm --compile of both policies (torch.compile of the training step).")
     ap.add_argument("--training", default="together", choices=("together", "in-turn"),
                     help="together: both policies at once, one thread each; in-turn: each alone on two threads, "

@@ -41,7 +41,7 @@ from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
 from el3dd_core.policy.configuration import preset
 from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.checkpoint import make_optimizer
-from el3dd_core.training.train_policy import _collate, split_files
+from el3dd_core.training.train_policy import COMPILE_MODES, _collate, split_files
 from el3dd_core.vae.configuration import VAEConfig
 from report import emit
 
@@ -69,8 +69,8 @@ def main() -> None:
     key = f"text_{sbert}"
     draws = [int(k) for k in args.noise_draws.split(",")]
     modes = args.compile.split(",")
-    if any(m not in ("eager", "compiled") for m in modes):
-        raise SystemExit(f"--compile {args.compile!r}: give eager and/or compiled")
+    if any(m not in COMPILE_MODES for m in modes):
+        raise SystemExit(f"--compile {args.compile!r}: give any of {', '.join(COMPILE_MODES)}")
     variants = {(name if k == 1 else f"{name}/draws={k}") + ("/compiled" if m == "compiled" else ""): (name, k, m)
                 for name in args.backbones.split(",") for k in draws for m in modes}
     backbones = list(variants)
