@@ -16,6 +16,11 @@ kept (``el3dd evaluate --candidates K``), reported as ``POLICY@kK``; ``spread_mm
 distance of the largest K's sampled end points to their mean: the policy's own uncertainty, since
 the scripted expert is deterministic.
 
+``--samplers ddpm,ddim-zero``: each policy is also measured with those reverse processes
+(``el3dd evaluate --sampler``), reported as ``POLICY@SAMPLER`` (``POLICY@SAMPLER@kK`` with candidates);
+the first sampler (default: the policy's own) is reported as ``POLICY``. ddim-zero is deterministic,
+so it is measured with one candidate only.
+
 The number of training samples each model has seen is reported beside its errors (steps x batch),
 because on 2 cores that, not the data, is what an hour buys.
 
@@ -34,6 +39,7 @@ import numpy as np
 import torch
 
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
+from el3dd_core.diffusion.scheduler import SAMPLERS
 from el3dd_core.policy.modeling import DiffuserActor, medoid_pick, repeat_batch
 from el3dd_core.training.train_policy import _collate, split_files
 from report import emit, run_of
@@ -88,6 +94,8 @@ def main() -> None:
                     help="Report the blind MLP after it has seen each of these numbers of training samples.")
     ap.add_argument("--candidates", default="1",
                     help="Comma list of K: each policy's error with the medoid of K sampled plans (1: one sample).")
+    ap.add_argument("--samplers", default="own",
+                    help="Comma list of reverse processes: own (the policy's scheduler), " + ", ".join(SAMPLERS) + ".")
     ap.add_argument("--observations", default="keyposes", choices=("keyposes", "frames"),
                     help="Which states to score: the starts of keypose intervals (3DDA's samples) or every frame.")
     ap.add_argument("--threads", type=int, default=2)
@@ -96,6 +104,11 @@ def main() -> None:
     ks = sorted({int(k) for k in args.candidates.split(",")})
     if ks[0] < 1:
         raise SystemExit(f"--candidates must be >= 1, got {args.candidates}")
+    samplers = [s.strip() for s in args.samplers.split(",") if s.strip()]
+    bad = [s for s in samplers if s != "own" and s not in SAMPLERS]
+    if bad or not samplers or len(set(samplers)) != len(samplers):
+        raise SystemExit(f"--samplers must be distinct names among own, {', '.join(SAMPLERS)}; got {args.samplers!r}")
+    runs = [(sp, k) for sp in samplers for k in ks if not (sp == "ddim-zero" and k > 1)]
     torch.set_num_threads(args.threads)
     meta = json.loads((args.data / "meta.json").read_text())
     sbert = next((e for e in meta["embeddings"] if e.startswith("sbert")), None)
@@ -113,11 +126,12 @@ def main() -> None:
     t0 = time.perf_counter()
     mlps = blind_mlps(fit, sbert, [int(v) for v in args.mlp_samples.split(",")])
     report = {"benchmark": "desk_offline_errors", "data": str(args.data), "threads": args.threads,
-              "observations": args.observations, "metric": "distance of the sampled trajectory's last pose to the next keypose",
+              "samplers": samplers, "observations": args.observations, "metric": "distance of the sampled trajectory's last pose to the next keypose",
               "blind_mlp_train_seconds": round(time.perf_counter() - t0, 1), "splits": {}}
     for split, files in (("train", train_files), ("held_out", val_files)):
         ds, idx = load_split(args.data, files, embeddings, args.samples, args.observations)
-        names = {(str(p), k): str(p) if k == 1 else f"{p}@k{k}" for p, _, _ in policies for k in ks}
+        names = {(str(p), sp, k): str(p) + ("" if sp == samplers[0] else f"@{sp}") + ("" if k == 1 else f"@k{k}")
+                 for p, _, _ in policies for sp, k in runs}
         rows: dict[str, list] = {"stay_still": [], **{f"blind_mlp@{n}": [] for n in mlps}, **{v: [] for v in names.values()}}
         spread: dict[str, list] = {str(p): [] for p, _, _ in policies}
         fixed = []
@@ -133,10 +147,11 @@ def main() -> None:
             for p, m, text in policies:
                 inp = m.prepare_inputs(b["pcd"], b["curr_gripper"], b[f"text_{text}"], b.get(f"text_{text}_mask"),
                                        b.get("rgb"), None, b[f"text_{sbert}"] if m.cfg.sbert_dim else None)
-                for k in ks:  # the K draws of el3dd evaluate --candidates K, drawn once for the medoid and the spread
-                    xyz = m.sample(repeat_batch(inp, k), torch.Generator().manual_seed(c))["xyz"]
-                    rows[names[(str(p), k)]].append((xyz[medoid_pick(xyz, k), -1] - goal).norm(dim=-1))
-                    if k == ks[-1] > 1:
+                for sp, k in runs:  # the K draws of el3dd evaluate --candidates K, drawn once for the medoid and the spread
+                    sampler = None if sp == "own" else sp
+                    xyz = m.sample(repeat_batch(inp, k), torch.Generator().manual_seed(c), sampler=sampler)["xyz"]
+                    rows[names[(str(p), sp, k)]].append((xyz[medoid_pick(xyz, k), -1] - goal).norm(dim=-1))
+                    if k == ks[-1] > 1 and sp == samplers[0]:
                         ends = xyz[:, -1].view(len(goal), k, 3)
                         spread[str(p)].append((ends - ends.mean(1, keepdim=True)).norm(dim=-1).mean(1))
         fixed_arr = np.array(fixed)

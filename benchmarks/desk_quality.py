@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+from el3dd_core.diffusion.scheduler import SAMPLERS
 from el3dd_core.policy.configuration import preset
 from el3dd_core.training.train_policy import COMPILE_MODES
 from report import emit
@@ -71,6 +72,9 @@ def main() -> None:
     ap.add_argument("--plan-pace", type=float, default=None,
                     help="Both policies' plans executed at this many metres per env step (el3dd evaluate --plan-pace; "
                          "default: one pose per step, as 3DDA); their evaluations then go to WORK/eval-NAME-pM.")
+    ap.add_argument("--sampler", default=None, choices=SAMPLERS,
+                    help="Both policies' reverse process at evaluation (el3dd evaluate --sampler; default: their own, "
+                         "DDPM); their evaluations then go to WORK/eval-NAME-SAMPLER.")
     ap.add_argument("--backbone", default=None, choices=("cnn", "patch"),
                     help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
     ap.add_argument("--value-position", default=None, choices=("none", "relative"),
@@ -125,8 +129,9 @@ def main() -> None:
         for cmd in train:
             _run_all([cmd], env)
     trained = time.time()
-    suffix = (f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace:g}" if args.plan_pace else "")
-    pace = ["--plan-pace", str(args.plan_pace)] if args.plan_pace else []
+    suffix = ((f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace:g}" if args.plan_pace else "")
+              + (f"-{args.sampler}" if args.sampler else ""))
+    pace = (["--plan-pace", str(args.plan_pace)] if args.plan_pace else []) + (["--sampler", args.sampler] if args.sampler else [])
     for name in names:  # one after the other, two workers each
         policy = w / name / ("final_ema" if args.ema else "final")
         if not policy.exists():
@@ -144,7 +149,7 @@ def main() -> None:
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "instructions": args.instructions, "noise_draws": args.noise_draws, "compile": args.compile,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
-              "candidates": args.candidates, "plan_pace": args.plan_pace, "backbone": args.backbone or preset("desk-cpu").backbone,
+              "candidates": args.candidates, "plan_pace": args.plan_pace, "sampler": args.sampler, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "bound_chains": bounds if refs else None,

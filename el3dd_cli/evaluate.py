@@ -67,6 +67,9 @@ def evaluate(
     inference_steps: int = typer.Option(None, "--inference-steps", help="Denoising steps (default: the policy's)."),
     candidates: int = typer.Option(1, "--candidates",
                                    help="Plans sampled per planning step (one batch); the medoid is executed (default 1: 3DDA)."),
+    sampler: str = typer.Option(None, "--sampler",
+                                help="ddpm, ddim, or ddim-zero (DDIM from zero noise: one deterministic plan per "
+                                     "observation); default: the policy's own scheduler (DDPM)."),
     inference: str = typer.Option("eager", "--inference",
                                   help="eager, or compiled (torch.compile the denoiser: ~30 s per worker, then 1.25-1.4x faster steps)."),
     seed: int = typer.Option(0, "--seed"),
@@ -86,7 +89,7 @@ def evaluate(
     try:
         cfg = EvalConfig(policy=policy, env=env, calvin_config=calvin_config, chains=chains, step_budget=step_budget,
                          replan_every=replan_every, inference_steps=inference_steps, candidates=candidates,
-                         inference=inference, seed=seed, plan_pace=plan_pace,
+                         inference=inference, seed=seed, plan_pace=plan_pace, sampler=sampler,
                          shard=_parse_shard(shard), record=_parse_record(record))
         check_agent(cfg)
     except (ValueError, EnvError, AgentError) as e:

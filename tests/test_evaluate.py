@@ -168,6 +168,32 @@ def test_candidates_are_pinned_and_plan_the_medoid(tiny_policy, tmp_path):
     assert r["error"] is None and agent.plans == 1 and agent.last_plan.shape == (19, 4)
 
 
+def test_sampler_is_pinned_and_ddim_zero_plans_the_same_from_any_seed(tiny_policy, tmp_path):
+    default = EvalConfig(policy=str(tiny_policy), chains=1, step_budget=3, inference_steps=2)
+    assert "sampler" not in default.pinned()  # folders evaluated before the option still resume
+    zero = EvalConfig(policy=str(tiny_policy), chains=1, step_budget=3, inference_steps=2, sampler="ddim-zero")
+    assert zero.pinned()["sampler"] == "ddim-zero"
+    evaluate(default, tmp_path / "e")
+    with pytest.raises(ResultsError, match="sampler"):
+        evaluate(zero, tmp_path / "e")
+    with pytest.raises(ValueError, match="candidates must be 1"):
+        EvalConfig(policy=str(tiny_policy), sampler="ddim-zero", candidates=4)
+    with pytest.raises(ValueError, match="--sampler must be one of"):
+        EvalConfig(policy=str(tiny_policy), sampler="dpm")
+    env = DeskEvalEnv()
+    state, chain = evaluation_chains(1)[0]
+    plans = {}
+    for sampler in (None, "ddim-zero"):
+        for seed in (0, 1):
+            agent = PolicyAgent(tiny_policy, env.cameras, inference_steps=2, sampler=sampler)
+            r = run_chain(env, agent, 0, state, chain, EVAL_INSTRUCTIONS, 1, seed=seed)
+            assert r["error"] is None
+            plans[sampler, seed] = agent.last_plan[:, :3]
+    env.close()
+    assert not np.allclose(plans[None, 0], plans[None, 1])  # DDPM: the seed draws the plan
+    np.testing.assert_array_equal(plans["ddim-zero", 0], plans["ddim-zero", 1])
+
+
 def test_plan_pace_executes_as_many_poses_as_the_path_needs(tiny_policy, tmp_path):
     from el3dd_core.evaluation.agents import RAD_PER_METRE, paced_indices
 
@@ -217,6 +243,8 @@ def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     (["random", "--candidates", "0"], "candidates must be"),
     (["random", "--shard", "x"], "--shard must look like"),
     (["random", "--plan-pace", "0"], "--plan-pace must be a positive"),
+    (["random", "--sampler", "euler"], "--sampler must be one of"),
+    (["random", "--sampler", "ddim-zero", "--candidates", "2"], "--candidates must be 1"),
 ])
 def test_cli_bad_input(tmp_path, args, problem):
     (tmp_path / "empty").mkdir()

@@ -434,3 +434,38 @@ def test_noise_draws_equal_the_batch_repeated(diffusion):
         m.compute_loss(batch, "text", noise=m.draw_noise(2, torch.Generator().manual_seed(1), draws=2))
     with pytest.raises(ValueError, match="draws must be >= 1"):
         m.draw_noise(3, draws=0)
+
+
+@pytest.mark.parametrize("diffusion", ["action", "latent"])
+def test_samplers_ddim_zero_is_deterministic_and_the_default_is_the_trained_ddpm(diffusion):
+    from el3dd_core.diffusion.scheduler import NoiseScheduler, inference_scheduler
+    from el3dd_core.vae.configuration import VAEConfig
+
+    vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict() if diffusion == "latent" else None
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(diffusion=diffusion, vae=vae, inference_steps=5)).eval()
+    for p in m.parameters():  # AdaLN starts at zero: perturb it so that the noisy input matters
+        p.data.add_(torch.randn_like(p) * 0.05)
+    batch = _batch(b=2)
+    inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
+
+    def draw(sampler, seed):
+        return m.sample(inp, torch.Generator().manual_seed(seed), sampler=sampler)["xyz"]
+
+    torch.testing.assert_close(draw(None, 3), draw("ddpm", 3))  # the presets train and sample DDPM
+    assert not torch.allclose(draw("ddpm", 3), draw("ddpm", 4))
+    assert not torch.allclose(draw("ddim", 3), draw("ddim", 4)) and not torch.allclose(draw("ddim", 3), draw("ddpm", 3))
+    zero = draw("ddim-zero", 3)
+    torch.testing.assert_close(zero, draw("ddim-zero", 4), rtol=0, atol=0)  # no randomness left
+    assert not torch.allclose(zero, draw("ddim", 3))
+    with pytest.raises(ValueError, match="candidates must be 1"):
+        m.sample(inp, sampler="ddim-zero", candidates=2)
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        m.sample(inp, sampler="euler")
+    # the schedule is swapped, not its betas; the model's own scheduler is left as it was
+    own = m.latent_scheduler if diffusion == "latent" else m.pos_scheduler
+    swapped, scale = inference_scheduler(own, "ddim-zero")
+    assert own.cfg.kind == "ddpm" and swapped.cfg.kind == "ddim" and swapped.cfg.eta == 0 and scale == 0.0
+    torch.testing.assert_close(swapped.alphas_cumprod, own.alphas_cumprod)
+    assert inference_scheduler(own, None) == (own, 1.0)
+    assert inference_scheduler(NoiseScheduler(kind="ddim", eta=0.5), "ddim")[0].cfg.eta == 0.0

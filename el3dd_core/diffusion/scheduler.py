@@ -122,3 +122,30 @@ class NoiseScheduler:
             noise = torch.randn(sample.shape, generator=generator, dtype=sample.dtype, device=sample.device)
             out = out + std * noise
         return out
+
+
+SAMPLERS = ("ddpm", "ddim", "ddim-zero")
+
+
+def inference_scheduler(scheduler: NoiseScheduler, sampler: str | None) -> tuple[NoiseScheduler, float]:
+    """The reverse process to sample with, and the scale of its initial noise.
+
+    None: the policy's own scheduler from standard Gaussian noise (what it was trained with; DDPM
+    for every preset). "ddpm": DDPM from Gaussian noise. "ddim": DDIM with eta 0 from Gaussian
+    noise. "ddim-zero": DDIM with eta 0 from the prior's mean (zero noise): one deterministic
+    trajectory per observation. Why offer it: for a deterministic expert the data have one mode, and
+    a small policy's sampling spread is its own uncertainty; on a desk policy the zero start cut the
+    mean keypose error by a quarter (docs/policy.md, "Samplers"). The model, its weights and the
+    training schedule are the same for all three.
+    """
+    if sampler is None:
+        return scheduler, 1.0
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
+    kind = "ddpm" if sampler == "ddpm" else "ddim"
+    if scheduler.cfg.kind == kind and (kind == "ddpm" or scheduler.cfg.eta == 0):
+        return scheduler, 0.0 if sampler == "ddim-zero" else 1.0
+    from dataclasses import replace
+
+    out = NoiseScheduler(replace(scheduler.cfg, kind=kind, eta=0.0))
+    return out, 0.0 if sampler == "ddim-zero" else 1.0

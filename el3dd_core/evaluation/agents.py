@@ -30,11 +30,17 @@ class PolicyAgent:
 
     def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
                  inference_steps: int | None = None, inference: str = "eager", candidates: int = 1,
-                 plan_pace: float | None = None):
+                 plan_pace: float | None = None, sampler: str | None = None):
+        from el3dd_core.diffusion.scheduler import SAMPLERS
         from el3dd_core.policy.inference import Policy
 
         if candidates < 1:
             raise AgentError(f"--candidates must be >= 1, got {candidates}")
+        if sampler is not None and sampler not in SAMPLERS:
+            raise AgentError(f"--sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
+        if sampler == "ddim-zero" and candidates > 1:
+            raise AgentError("--sampler ddim-zero draws one deterministic plan per observation: --candidates must be 1")
+        self.sampler = sampler
         self.candidates = candidates
         self.path = resolve_policy_path(path)
         self.policy = Policy.from_pretrained(self.path, inference=inference)
@@ -75,7 +81,7 @@ class PolicyAgent:
             if self.plans == 0:
                 self._check_images(obs)
             out = self.policy.predict(obs, self.instruction, self.generator, self.inference_steps,
-                                      candidates=self.candidates)
+                                      candidates=self.candidates, sampler=self.sampler)
             self.plans += 1
             self.last_plan = np.concatenate([out["xyz"], out["gripper"][:, None]], axis=1)
             keep = paced_indices(np.asarray(obs["robot_obs"])[:6], out["xyz"][: self.replan_every],
@@ -176,7 +182,8 @@ def resolve_policy_path(path: str | Path) -> Path:
 
 
 def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,
-               inference: str = "eager", candidates: int = 1, plan_pace: float | None = None):
+               inference: str = "eager", candidates: int = 1, plan_pace: float | None = None,
+               sampler: str | None = None):
     """``spec``: expert | random | zero | a policy folder."""
     if spec == "expert":
         return ExpertAgent(env)
@@ -184,4 +191,4 @@ def make_agent(spec: str, env, replan_every: int | None = None, inference_steps:
         return RandomAgent()
     if spec == "zero":
         return ZeroAgent()
-    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference, candidates, plan_pace)
+    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference, candidates, plan_pace, sampler)

@@ -34,6 +34,9 @@ class EvalConfig:
         worker, then faster steps; results match eager to rounding).
     plan_pace: metres per env step at which a plan's poses are executed (None: one pose per step,
         3DDA); see ``agents.paced_indices``.
+    sampler: the reverse diffusion process (None: the policy's own, DDPM; "ddpm", "ddim", or
+        "ddim-zero": DDIM from zero noise, one deterministic plan per observation); see
+        ``diffusion.scheduler.inference_scheduler``.
     shard: (i, n): this process evaluates chains i, i+n, i+2n, ...
     record: chain indices whose every step is recorded for ``el3dd visualize``.
     """
@@ -49,6 +52,7 @@ class EvalConfig:
     inference: str = "eager"
     seed: int = 0
     plan_pace: float | None = None
+    sampler: str | None = None
     shard: tuple[int, int] = (0, 1)
     record: tuple[int, ...] = ()
 
@@ -63,6 +67,12 @@ class EvalConfig:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
         if self.plan_pace is not None and not self.plan_pace > 0:
             raise ValueError(f"--plan-pace must be a positive distance per step in metres, got {self.plan_pace}")
+        from el3dd_core.diffusion.scheduler import SAMPLERS
+
+        if self.sampler is not None and self.sampler not in SAMPLERS:
+            raise ValueError(f"--sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
+        if self.sampler == "ddim-zero" and self.candidates > 1:
+            raise ValueError("--sampler ddim-zero draws one deterministic plan per observation: --candidates must be 1")
         if self.step_budget < 1:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
         from el3dd_core.policy.inference import INFERENCE_MODES
@@ -88,6 +98,8 @@ class EvalConfig:
             d.pop("candidates")
         if self.plan_pace is None:
             d.pop("plan_pace")
+        if self.sampler is None:
+            d.pop("sampler")
         d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
         return d
 
@@ -133,7 +145,7 @@ def _init_worker(cfg: EvalConfig, threads: int) -> None:
     torch.set_num_threads(threads)
     env = make_env(cfg.env, cfg.calvin_config)
     _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference,
-                                                                   cfg.candidates, cfg.plan_pace),
+                                                                   cfg.candidates, cfg.plan_pace, cfg.sampler),
                    instructions=dict(EVAL_INSTRUCTIONS))
 
 
@@ -167,7 +179,7 @@ def check_agent(cfg: EvalConfig) -> None:
 
         try:
             PolicyAgent(resolve_policy_path(cfg.policy), ("static", "gripper") if cfg.env == "calvin" else DeskEvalEnv.cameras,
-                        cfg.replan_every, cfg.inference_steps, plan_pace=cfg.plan_pace)
+                        cfg.replan_every, cfg.inference_steps, plan_pace=cfg.plan_pace, sampler=cfg.sampler)
         except CheckpointError as e:
             raise AgentError(str(e)) from None
 

@@ -102,10 +102,12 @@ class Policy:
 
     @torch.inference_mode()
     def predict(self, observation: dict, instruction: str, generator: torch.Generator | None = None,
-                steps: int | None = None, trace: dict | None = None, candidates: int = 1) -> dict[str, np.ndarray]:
+                steps: int | None = None, trace: dict | None = None, candidates: int = 1,
+                sampler: str | None = None) -> dict[str, np.ndarray]:
         """-> xyz (P, 3), euler (P, 3), quat_xyzw (P, 4), gripper (P,) in {-1, 1}: absolute poses.
 
         ``candidates``: sample that many plans and return their medoid (``DiffuserActor.sample``).
+        ``sampler``: None (the policy's own scheduler), "ddpm", "ddim" or "ddim-zero" (``DiffuserActor.sample``).
 
         ``trace``: filled with ``denoising`` (one (P, 3) world xyz and (P,) open probability per
         step, noise first) and ``fps_xyz`` (world positions of the scene tokens FPS kept)."""
@@ -115,7 +117,7 @@ class Policy:
         text, mask, sbert = self._text(instruction)
         inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip).float()[None, None], text, mask, rgb, sbert=sbert)
         raw = {} if trace is not None else None
-        out = self.model.sample(inputs, generator, steps, raw, candidates)
+        out = self.model.sample(inputs, generator, steps, raw, candidates, sampler)
         if trace is not None:
             trace["denoising"] = [(xyz[0].double().numpy() + robot_obs[:3], p[0].numpy()) for xyz, p in raw["steps"]]
             trace["fps_xyz"] = raw["fps_xyz"][0].double().numpy() + robot_obs[:3]

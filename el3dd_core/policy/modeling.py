@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from el3dd_core.diffusion.losses import dda_loss
-from el3dd_core.diffusion.scheduler import NoiseScheduler
+from el3dd_core.diffusion.scheduler import NoiseScheduler, inference_scheduler
 from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.policy.denoiser import TrajectoryDenoiser
 from el3dd_core.policy.scene_encoder import SceneEncoder
@@ -152,8 +152,11 @@ class DiffuserActor(nn.Module):
     # ------------------------------------------------------------ inference
     @torch.inference_mode()
     def sample(self, inputs: dict, generator: torch.Generator | None = None, steps: int | None = None,
-               trace: dict | None = None, candidates: int = 1) -> dict:
-        """Denoise from Gaussian noise; returns relative xyz (metres), 6D rotation, open probability.
+               trace: dict | None = None, candidates: int = 1, sampler: str | None = None) -> dict:
+        """Denoise from noise; returns relative xyz (metres), 6D rotation, open probability.
+
+        ``sampler``: None (the policy's own scheduler, DDPM), "ddpm", "ddim" or "ddim-zero" (DDIM from
+        zero initial noise: deterministic); see ``diffusion.scheduler.inference_scheduler``.
 
         The scene encoder and everything fixed across steps (scene rotary terms, proprio, FPS) run
         once; each step runs the denoiser only. ``trace`` (a dict) receives what a viewer shows:
@@ -168,45 +171,50 @@ class DiffuserActor(nn.Module):
         """
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
+        if sampler == "ddim-zero" and candidates > 1:
+            raise ValueError("the ddim-zero sampler draws one deterministic plan per observation: candidates must be 1")
         ctx, lang, mask = self.encode(inputs)  # once: the K candidates share the observation
         b = inputs["pcd"].shape[0]
         if candidates == 1:
-            return self._sample_encoded(ctx, lang, mask, b, generator, steps, trace)
+            return self._sample_encoded(ctx, lang, mask, b, generator, steps, trace, sampler)
         raw = {} if trace is not None else None
-        out = self._sample_encoded(*repeat_batch((ctx, lang, mask), candidates), b * candidates, generator, steps, raw)
+        out = self._sample_encoded(*repeat_batch((ctx, lang, mask), candidates), b * candidates, generator, steps, raw,
+                                   sampler)
         pick = medoid_pick(out["xyz"], candidates)
         if trace is not None:
             trace["steps"] = [(x[pick], o[pick]) for x, o in raw["steps"]]
             trace["fps_xyz"] = raw["fps_xyz"][pick]
         return {k: v[pick] for k, v in out.items()}
 
-    def _sample_encoded(self, ctx, lang, mask, b, generator, steps, trace) -> dict:
+    def _sample_encoded(self, ctx, lang, mask, b, generator, steps, trace, sampler=None) -> dict:
         """Denoise ``b`` trajectories (or latents) from an encoded observation."""
         if self.vae is not None:
-            return self._sample_latent(ctx, lang, mask, b, generator, steps, trace)
+            return self._sample_latent(ctx, lang, mask, b, generator, steps, trace, sampler)
         p, r = self.cfg.num_poses, self.cfg.rotation_dim
         steps = steps or self.cfg.inference_steps
-        self.pos_scheduler.set_timesteps(steps)
-        self.rot_scheduler.set_timesteps(steps)
-        x = torch.randn((b, p, 3 + r), generator=generator)
+        pos_sched, scale = inference_scheduler(self.pos_scheduler, sampler)
+        rot_sched, _ = inference_scheduler(self.rot_scheduler, sampler)
+        pos_sched.set_timesteps(steps)
+        rot_sched.set_timesteps(steps)
+        x = torch.randn((b, p, 3 + r), generator=generator) * scale
         open_logits = None
-        for t in self.pos_scheduler.timesteps:
+        for t in pos_sched.timesteps:
             tt = torch.full((b,), int(t), dtype=torch.long)
             eps_pos, eps_rot, open_logits = self.denoiser(x, tt, ctx, lang, mask)
-            x = torch.cat([self.pos_scheduler.step(eps_pos, int(t), x[..., :3], generator),
-                           self.rot_scheduler.step(eps_rot, int(t), x[..., 3:], generator)], -1)
+            x = torch.cat([pos_sched.step(eps_pos, int(t), x[..., :3], generator),
+                           rot_sched.step(eps_rot, int(t), x[..., 3:], generator)], -1)
             if trace is not None:
                 trace.setdefault("steps", []).append((self.unnormalize_pos(x[..., :3]), torch.sigmoid(open_logits)[..., 0]))
         if trace is not None:
             trace["fps_xyz"] = self.unnormalize_pos(ctx["fps_pos"])
         return {"xyz": self.unnormalize_pos(x[..., :3]), "rotation_6d": x[..., 3:], "open": torch.sigmoid(open_logits)[..., 0]}
 
-    def _sample_latent(self, ctx, lang, mask, b, generator, steps, trace) -> dict:
+    def _sample_latent(self, ctx, lang, mask, b, generator, steps, trace, sampler=None) -> dict:
         """Denoise a latent, then decode it; the trace gets the decoded trajectory of every step."""
         vcfg = self.vae.cfg
-        sched = self.latent_scheduler
+        sched, scale = inference_scheduler(self.latent_scheduler, sampler)
         sched.set_timesteps(steps or self.cfg.inference_steps)
-        z = torch.randn((b, vcfg.latent_tokens, vcfg.latent_dim), generator=generator)
+        z = torch.randn((b, vcfg.latent_tokens, vcfg.latent_dim), generator=generator) * scale
         for t in sched.timesteps:
             tt = torch.full((b,), int(t), dtype=torch.long)
             eps, _, _ = self.denoiser(z, tt, ctx, lang, mask)
