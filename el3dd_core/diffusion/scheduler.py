@@ -135,8 +135,9 @@ def inference_scheduler(scheduler: NoiseScheduler, sampler: str | None) -> tuple
     noise. "ddim-zero": DDIM with eta 0 from the prior's mean (zero noise): one deterministic
     trajectory per observation. Why offer it: for a deterministic expert the data have one mode, and
     a small policy's sampling spread is its own uncertainty; on a desk policy the zero start cut the
-    mean keypose error by a quarter (docs/policy.md, "Samplers"). The model, its weights and the
-    training schedule are the same for all three.
+    mean keypose error by a quarter, yet solved fewer chains in closed loop, where a missed attempt
+    needs a different retry (docs/policy.md, "Samplers"). The model, its weights and the training
+    schedule are the same for all of them.
     """
     if sampler is None:
         return scheduler, 1.0
