@@ -30,6 +30,9 @@ def collect(
     segment_end: str = typer.Option("success", "--segment-end",
                                     help="success (an annotation ends where the oracle first sees the task done) or "
                                          "skill (the expert finishes its skill and the annotation covers it)."),
+    recoveries: float = typer.Option(0.0, "--recoveries",
+                                     help="Fraction (0..1) of grasping subtasks whose expert first misses the grasp by "
+                                          "2-5 cm and recovers; only the recovery is annotated."),
 ) -> None:
     """Record scripted-expert chains on the desk in CALVIN's on-disk layout (resumable)."""
     from el3dd_core.data.collect import CollectConfig, CollectError, check_out_dir, collect as run_collect
@@ -38,7 +41,7 @@ def collect(
         fail(f"--workers must be >= 1, got {workers}")
     try:
         cfg = CollectConfig(episodes=episodes, seed=seed, chain_length=chain_length, subtask_steps=subtask_steps,
-                            segment_end=segment_end)
+                            segment_end=segment_end, recoveries=recoveries)
         check_out_dir(out, cfg)
     except CollectError as e:
         fail(str(e))
@@ -56,7 +59,8 @@ def collect(
                             (CollectError,), "episodes", out)
     console.print(
         f"collected {summary['episodes']} episodes, {summary['frames']} frames, "
-        f"{summary['successful_subtasks']}/{summary['subtasks']} subtasks annotated -> {out}"
+        f"{summary['successful_subtasks']}/{summary['subtasks']} subtasks annotated"
+        + (f" ({summary['recoveries']} after a missed grasp)" if cfg.recoveries else "") + f" -> {out}"
     )
 
 

@@ -90,6 +90,10 @@ def test_cli_bad_input_is_one_line(tmp_path):
                         "--segment-end", "end"], capture_output=True, text=True)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 1 and len(lines) == 1 and "--segment-end must be success or skill" in lines[0]
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "1",
+                        "--recoveries", "2"], capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and "--recoveries must be in 0..1" in lines[0]
 
 
 def test_skill_segments_run_past_success_on_the_same_frames(dataset, tmp_path):
@@ -112,3 +116,37 @@ def test_skill_segments_run_past_success_on_the_same_frames(dataset, tmp_path):
         collect(tmp_path / "skill", CollectConfig(episodes=1, seed=cfg.seed, chain_length=cfg.chain_length))
     with pytest.raises(CollectError, match="--segment-end"):
         CollectConfig(episodes=1, segment_end="end")
+
+
+def test_recoveries_annotate_the_recovery_and_not_the_miss(dataset, tmp_path):
+    """--recoveries 1: the same chain; the expert first closes on nothing 2-5 cm beside the grasp,
+    and the annotation starts on that closed, empty gripper, so the miss is in no training segment."""
+    out, cfg, _ = dataset
+    rcfg = CollectConfig(episodes=1, seed=cfg.seed, chain_length=cfg.chain_length, recoveries=1.0)
+    summary = collect(tmp_path / "rec", rcfg)
+    assert summary["successful_subtasks"] == 1 and summary["recoveries"] == 1
+    ann = {d: np.load(d / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+           for d in (out, tmp_path / "rec")}
+    assert ann[out]["language"]["task"][0] == ann[tmp_path / "rec"]["language"]["task"][0] == "turn_off_lightbulb"
+    (plain_start, _), (start, end) = ann[out]["info"]["indx"][0], ann[tmp_path / "rec"]["info"]["indx"][0]
+    assert plain_start == 0 and start > 20 and end > start  # the miss: recorded, not annotated
+    first = np.load(tmp_path / "rec" / f"episode_{start:07d}.npz")
+    assert first["robot_obs"][14] == -1 and first["actions"][6] == 1  # closed on nothing, opening
+    assert first["robot_obs"][6] < 0.01  # the fingers met: nothing between them
+
+    def first_close(d, lo, hi):
+        for fid in range(lo, hi + 1):
+            z = np.load(d / f"episode_{fid:07d}.npz")
+            if z["actions"][6] == -1:
+                return z["actions"][:2]
+        raise AssertionError("the expert never closed the gripper")
+
+    miss = first_close(tmp_path / "rec", 0, start)
+    grasp = first_close(out, plain_start, ann[out]["info"]["indx"][0][1])
+    assert 0.018 < np.linalg.norm(miss - grasp) < 0.052, (miss, grasp)
+    assert np.linalg.norm(first_close(tmp_path / "rec", start, end) - grasp) < 0.005  # then the real grasp
+    assert json.loads((tmp_path / "rec" / "collect.json").read_text())["recoveries"] == 1.0
+    with pytest.raises(CollectError, match="recoveries=1.0"):
+        collect(tmp_path / "rec", CollectConfig(episodes=1, seed=cfg.seed, chain_length=cfg.chain_length))
+    with pytest.raises(CollectError, match="--recoveries"):
+        CollectConfig(episodes=1, recoveries=1.5)

@@ -45,6 +45,13 @@ class CollectConfig:
         step after which the oracle still sees the task done. Why it exists:
         with "success" every demonstration stops exactly at the oracle's threshold (a drawer pushed
         12 of the 12 cm asked), so a policy that stops a little short of its target fails.
+    recoveries: the fraction of subtasks with a grasp (lift, rotate, unstack, drawer, slider, switch)
+        whose expert first misses it: goes down 2-5 cm beside the grasp, closes on nothing, then
+        opens, backs off and does the task. The miss is recorded but outside the annotation, which
+        starts on the closed, empty gripper, so a policy trained on the annotations learns the
+        recovery and not the miss. Why: evaluated desk policies miss grasps by a few centimetres and
+        then pull with an empty gripper for the rest of the subtask, a state their demonstrations
+        never show (docs/benchmarks.md, session 22). 0 = none (the data of earlier versions).
     """
 
     episodes: int
@@ -52,8 +59,11 @@ class CollectConfig:
     chain_length: int = 5
     subtask_steps: int = 360  # CALVIN's per-subtask budget
     segment_end: str = "success"
+    recoveries: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.recoveries <= 1.0:
+            raise CollectError(f"--recoveries must be in 0..1, got {self.recoveries}")
         if self.segment_end not in SEGMENT_ENDS:
             raise CollectError(f"--segment-end must be {' or '.join(SEGMENT_ENDS)}, got {self.segment_end!r}")
         if not 1 <= self.episodes <= MAX_EPISODES:
@@ -111,12 +121,15 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
         first = index * FRAMES_PER_EPISODE
         frame = first
         annotations = []
-        for task in chain:
-            start_snap, start_frame, done = env.snapshot(), frame, False
-            last_done = None  # the last frame whose action left the task done
-            expert._gripper = env.gripper_action
-            for steps, action in enumerate(expert.actions(task)):
-                if steps >= cfg.subtask_steps:
+        # The misses draw from their own stream, so the chains and sentences are those of recoveries=0.
+        miss_rng = np.random.default_rng([cfg.seed, index, 1])
+
+        def play(actions, task, start_snap, budget) -> tuple[int, int | None]:
+            """Record and execute up to ``budget`` actions; (steps, the last frame that left the task done)."""
+            nonlocal frame, obs
+            steps, last_done = 0, None
+            for action in actions:
+                if steps >= budget:
                     break
                 pos, euler, g = env.parse_action(action)
                 robot = obs["robot_obs"]
@@ -129,15 +142,32 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
                     robot_obs=robot, scene_obs=obs["scene_obs"],
                 )
                 frame += 1
+                steps += 1
                 obs, _, _, info = env.step(action)
                 if task in completed_tasks(start_snap, info["snapshot"], [task]):
-                    done, last_done = True, frame - 1
+                    last_done = frame - 1
                     if cfg.segment_end == "success":
                         break
-            if not done:
+            return steps, last_done
+
+        for task in chain:
+            start_snap, start_frame = env.snapshot(), frame
+            expert._gripper = env.gripper_action
+            offset = expert.miss_offset(task, miss_rng) if miss_rng.random() < cfg.recoveries else None
+            if offset is None:
+                _, last_done = play(expert.actions(task), task, start_snap, cfg.subtask_steps)
+            else:  # the miss is recorded but left out of the annotation, which starts on the empty, closed gripper
+                used, last_done = play(expert.missed_grasp(task, offset), task, start_snap, cfg.subtask_steps)
+                if last_done is None:
+                    start_frame = frame
+                    _, last_done = play(expert.recover(task), task, start_snap, cfg.subtask_steps - used)
+                else:  # the miss itself did the task (never seen so far): an ordinary demonstration
+                    offset = None
+            if last_done is None:
                 break
             sentence = TRAIN_INSTRUCTIONS[task][int(rng.integers(len(TRAIN_INSTRUCTIONS[task])))]
-            annotations.append({"task": task, "ann": sentence, "indx": [start_frame, last_done]})
+            annotations.append({"task": task, "ann": sentence, "indx": [start_frame, last_done],
+                                **({"recovery": [float(v) for v in offset]} if offset is not None else {})})
         meta = {"index": index, "start": first, "end": frame - 1, "initial_state": state, "chain": chain, "annotations": annotations}
         write_json(out / ".episodes" / f"ep_{index:06d}.json", meta)
         return meta
@@ -160,10 +190,11 @@ def check_out_dir(out: Path, cfg: CollectConfig) -> None:
             raise CollectError(f"{manifest}: not valid JSON ({e.msg})") from None
         if have.get("format") != FORMAT or have.get("seed") != cfg.seed or have.get("chain_length") != cfg.chain_length \
                 or have.get("subtask_steps") != cfg.subtask_steps \
-                or have.get("segment_end", "success") != cfg.segment_end:
+                or have.get("segment_end", "success") != cfg.segment_end \
+                or have.get("recoveries", 0.0) != cfg.recoveries:
             raise CollectError(f"{out}: holds a different dataset ({manifest.name} says seed={have.get('seed')}, "
-                               f"chain_length={have.get('chain_length')}, segment_end={have.get('segment_end', 'success')}); "
-                               "choose another --out")
+                               f"chain_length={have.get('chain_length')}, segment_end={have.get('segment_end', 'success')}, "
+                               f"recoveries={have.get('recoveries', 0.0)}); choose another --out")
     elif out.exists() and any(out.iterdir()):
         raise CollectError(f"{out}: folder is not empty and holds no el3dd collect manifest; choose another --out")
 
@@ -212,7 +243,9 @@ def summarize(metas: list[dict]) -> dict:
     frames = sum(m["end"] - m["start"] + 1 for m in metas)
     subtasks = sum(len(m["chain"]) for m in metas)
     ok = sum(len(m["annotations"]) for m in metas)
-    return {"episodes": len(metas), "frames": frames, "subtasks": subtasks, "successful_subtasks": ok}
+    recovered = sum("recovery" in a for m in metas for a in m["annotations"])
+    return {"episodes": len(metas), "frames": frames, "subtasks": subtasks, "successful_subtasks": ok,
+            "recoveries": recovered}
 
 
 def _sentence_embeddings(sentences: list[str]) -> np.ndarray | None:

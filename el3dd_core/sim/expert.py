@@ -260,6 +260,56 @@ class Expert:
         yield from self.move(end, rot, settle=10)
         yield from self.move(end + [0, 0.03, 0.12], rot, settle=20)
 
+    # --------------------------------------------------------------- deliberate misses
+    KNOB_LINKS = {"open_drawer": "drawer_link", "close_drawer": "drawer_link", "move_slider_left": "slide_link",
+                  "move_slider_right": "slide_link", "turn_on_lightbulb": "switch_link", "turn_off_lightbulb": "switch_link"}
+
+    def grasp_target(self, task: str) -> tuple[np.ndarray, Rotation, str] | None:
+        """Where ``task``'s grasp closes (TCP position, hand orientation, "block" or "knob"); None without one."""
+        parts = task.split("_")
+        if task in self.KNOB_LINKS:
+            return self.knob(self.KNOB_LINKS[task]) + [0, 0, 0.002], down_quat(NEUTRAL_YAW), "knob"
+        if task.startswith(("lift_", "rotate_")) or task == "unstack_block":
+            pos, yaw = self.block(self._top_block() if task == "unstack_block" else parts[1])
+            return pos + [0, 0, 0.004], down_quat(grasp_yaw(yaw)), "block"
+        return None
+
+    def missed_grasp(self, task: str, offset: np.ndarray) -> Iterator[tuple]:
+        """Go down ``offset`` (m, horizontal) beside ``task``'s grasp and close the gripper on nothing.
+
+        Why: a policy that misses a grasp by a few centimetres closes its gripper on nothing, and
+        demonstrations that never miss never show what to do then. ``collect --recoveries`` records
+        this miss outside any annotation and the recovery (:meth:`recover`) inside one, so a policy
+        learns the correction and never the miss."""
+        target = self.grasp_target(task)
+        if target is None:
+            raise ValueError(f"{task!r} has no grasp to miss")
+        pos, rot, _ = target
+        pos = pos + [offset[0], offset[1], 0.0]
+        here = np.asarray(self.env.target_pos, dtype=float)
+        if here[2] < self.SAFE_Z - 0.02:
+            yield from self.move([here[0], here[1], self.SAFE_Z], Rotation.from_euler("xyz", self.env.target_euler), settle=1)
+        yield from self.move(pos + [0, 0, 0.08], rot, OPEN)
+        yield from self.move(pos, rot)
+        yield from self.gripper(CLOSE)
+
+    def recover(self, task: str) -> Iterator[tuple]:
+        """After a missed grasp: open the gripper, back off upwards, then do ``task`` as usual."""
+        yield from self.gripper(OPEN, steps=10)
+        pos = np.asarray(self.env.target_pos, dtype=float) + [0, 0, 0.06]
+        yield from self.move(pos, Rotation.from_euler("xyz", self.env.target_euler), settle=1)
+        yield from self.actions(task)
+
+    def miss_offset(self, task: str, rng: np.random.Generator) -> np.ndarray | None:
+        """A random horizontal miss of 2-5 cm for ``task``'s grasp, None when it has none. Beside a knob
+        the miss never points into the furniture (+y), where the hand would hit the desk instead."""
+        target = self.grasp_target(task)
+        if target is None:
+            return None
+        r = rng.uniform(0.02, 0.05)
+        a = rng.uniform(-np.pi, 0.0) if target[2] == "knob" else rng.uniform(-np.pi, np.pi)
+        return np.array([r * np.cos(a), r * np.sin(a)])
+
     def run(self, task: str, max_steps: int = 360, render=()) -> tuple[bool, int]:
         """Execute ``task``; True when the oracle sees it done within ``max_steps``."""
         from el3dd_core.tasks.oracle import completed_tasks
