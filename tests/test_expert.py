@@ -24,3 +24,35 @@ def test_expert_chains_lift_then_place(desk):
     expert = Expert(desk)
     assert expert.run("lift_red_block_table")[0]
     assert expert.run("place_in_drawer")[0]
+
+
+@pytest.mark.parametrize("task", ["open_drawer", "lift_red_block_table"])
+def test_expert_recovers_from_a_missed_grasp(desk, task):
+    """collect --recoveries: a grasp missed by 2-5 cm closes on nothing (or on an edge), then the recovery does the task."""
+    import numpy as np
+
+    from el3dd_core.tasks.oracle import completed_tasks
+
+    state = next(s for s in initial_states() if len(next_states(s, task)) == 1)
+    desk.reset(*state_to_scene_obs(state, L.DESK_SPOTS))
+    start = desk.snapshot()
+    expert = Expert(desk)
+    offset = expert.miss_offset(task, np.random.default_rng(0))  # a miss clear of the handle or block
+    assert 0.02 <= np.linalg.norm(offset) <= 0.05
+    grasp = expert.grasp_target(task)[0]
+    for action in expert.missed_grasp(task, offset):
+        desk.step(action)
+    snap = desk.snapshot()
+    assert task not in completed_tasks(start, snap, [task])
+    assert desk.robot_obs()[6] < 0.01 and desk.robot_obs()[14] == -1  # closed, nothing between the fingers
+    assert np.linalg.norm(desk.robot_obs()[:2] - grasp[:2] - offset) < 0.01
+    for steps, action in enumerate(expert.recover(task)):
+        desk.step(action)
+        if task in completed_tasks(start, desk.snapshot(), [task]):
+            break
+    else:
+        raise AssertionError(f"the expert did not recover {task}")
+    assert steps < 300
+    assert expert.miss_offset("push_blue_block_left", np.random.default_rng(0)) is None
+    knob_misses = [expert.miss_offset("open_drawer", np.random.default_rng(i)) for i in range(50)]
+    assert all(m[1] <= 0 for m in knob_misses)  # never into the furniture
