@@ -46,7 +46,7 @@ class CollectConfig:
         with "success" every demonstration stops exactly at the oracle's threshold (a drawer pushed
         12 of the 12 cm asked), so a policy that stops a little short of its target fails.
     recoveries: the fraction of subtasks with a grasp (lift, rotate, unstack, drawer, slider, switch)
-        whose expert first misses it: goes down 2-5 cm beside the grasp, closes on nothing, then
+        whose expert first misses it: goes down 2-5 cm beside the grasp, closes (on nothing or an edge), then
         opens, backs off and does the task. The miss is recorded but outside the annotation, which
         starts on the closed, empty gripper, so a policy trained on the annotations learns the
         recovery and not the miss. Why: evaluated desk policies miss grasps by a few centimetres and

@@ -275,7 +275,7 @@ class Expert:
         return None
 
     def missed_grasp(self, task: str, offset: np.ndarray) -> Iterator[tuple]:
-        """Go down ``offset`` (m, horizontal) beside ``task``'s grasp and close the gripper on nothing.
+        """Go down ``offset`` (m, horizontal) beside ``task``'s grasp and close the gripper (on nothing or an edge).
 
         Why: a policy that misses a grasp by a few centimetres closes its gripper on nothing, and
         demonstrations that never miss never show what to do then. ``collect --recoveries`` records
