@@ -21,6 +21,9 @@ MAX_STEP_POS = 0.012
 MAX_STEP_ROT = 0.06
 NEUTRAL_YAW = np.pi / 2
 OPEN, CLOSE = 1.0, -1.0
+# The link whose knob each knob task grasps.
+KNOB_LINKS = {"open_drawer": "drawer_link", "close_drawer": "drawer_link", "move_slider_left": "slide_link",
+              "move_slider_right": "slide_link", "turn_on_lightbulb": "switch_link", "turn_off_lightbulb": "switch_link"}
 
 
 def down_quat(yaw: float) -> Rotation:
@@ -165,12 +168,16 @@ class Expert:
 
     SAFE_Z = 0.56
 
+    def leave_upwards(self) -> Iterator[tuple]:
+        """Leave the previous task's end pose upwards to SAFE_Z first, when it is below it."""
+        pos = np.asarray(self.env.target_pos, dtype=float)
+        if pos[2] < self.SAFE_Z - 0.02:
+            yield from self.move([pos[0], pos[1], self.SAFE_Z], Rotation.from_euler("xyz", self.env.target_euler), settle=1)
+
     def actions(self, task: str) -> Iterator[tuple]:
         env = self.env
         parts = task.split("_")
-        pos = np.asarray(env.target_pos, dtype=float)
-        if pos[2] < self.SAFE_Z - 0.02:  # leave the previous task's end pose upwards first
-            yield from self.move([pos[0], pos[1], self.SAFE_Z], Rotation.from_euler("xyz", env.target_euler), settle=1)
+        yield from self.leave_upwards()
         if task.startswith("rotate_"):
             yield from self.rotate(parts[1], -np.pi / 2 if parts[-1] == "right" else np.pi / 2)
         elif task.startswith("push_into_drawer"):
@@ -261,14 +268,11 @@ class Expert:
         yield from self.move(end + [0, 0.03, 0.12], rot, settle=20)
 
     # --------------------------------------------------------------- deliberate misses
-    KNOB_LINKS = {"open_drawer": "drawer_link", "close_drawer": "drawer_link", "move_slider_left": "slide_link",
-                  "move_slider_right": "slide_link", "turn_on_lightbulb": "switch_link", "turn_off_lightbulb": "switch_link"}
-
     def grasp_target(self, task: str) -> tuple[np.ndarray, Rotation, str] | None:
         """Where ``task``'s grasp closes (TCP position, hand orientation, "block" or "knob"); None without one."""
         parts = task.split("_")
-        if task in self.KNOB_LINKS:
-            return self.knob(self.KNOB_LINKS[task]) + [0, 0, 0.002], down_quat(NEUTRAL_YAW), "knob"
+        if task in KNOB_LINKS:
+            return self.knob(KNOB_LINKS[task]) + [0, 0, 0.002], down_quat(NEUTRAL_YAW), "knob"
         if task.startswith(("lift_", "rotate_")) or task == "unstack_block":
             pos, yaw = self.block(self._top_block() if task == "unstack_block" else parts[1])
             return pos + [0, 0, 0.004], down_quat(grasp_yaw(yaw)), "block"
@@ -286,9 +290,7 @@ class Expert:
             raise ValueError(f"{task!r} has no grasp to miss")
         pos, rot, _ = target
         pos = pos + [offset[0], offset[1], 0.0]
-        here = np.asarray(self.env.target_pos, dtype=float)
-        if here[2] < self.SAFE_Z - 0.02:
-            yield from self.move([here[0], here[1], self.SAFE_Z], Rotation.from_euler("xyz", self.env.target_euler), settle=1)
+        yield from self.leave_upwards()
         yield from self.move(pos + [0, 0, 0.08], rot, OPEN)
         yield from self.move(pos, rot)
         yield from self.gripper(CLOSE)
