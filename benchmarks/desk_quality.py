@@ -79,6 +79,8 @@ def main() -> None:
                     help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
     ap.add_argument("--value-position", default=None, choices=("none", "relative"),
                     help="Both policies' value_position (default: the desk-cpu preset's).")
+    ap.add_argument("--fps-update", default=None, choices=("per-step", "per-observation"),
+                    help="Both policies' fps_update (train-ldm --fps-update; default: the desk-cpu preset's).")
     ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
                     help="The trajectories the VAE is trained on when --work has none yet (default: --observations; "
                          "sessions 5-14 trained it on keyposes).")
@@ -122,6 +124,7 @@ def main() -> None:
                                   "--noise-draws", str(args.noise_draws), "--compile", args.compile]
                                  + (["--backbone", args.backbone] if args.backbone else [])
                                  + (["--value-position", args.value_position] if args.value_position else [])
+                                 + (["--fps-update", args.fps_update] if args.fps_update else [])
                                  + extra + resume)
     if args.training == "together":
         _run_all(train, env)
@@ -151,6 +154,7 @@ def main() -> None:
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "plan_pace": args.plan_pace, "sampler": args.sampler, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,
+              "fps_update": args.fps_update or preset("desk-cpu").fps_update,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "bound_chains": bounds if refs else None,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}

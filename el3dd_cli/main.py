@@ -199,6 +199,9 @@ def train_ldm(
     value_position: str = typer.Option(None, "--value-position",
                                        help="none (3DDA) or relative (attention also reads where its keys are, "
                                             "relative to the query); default: the preset's."),
+    fps_update: str = typer.Option(None, "--fps-update",
+                                   help="per-step (3DDA: the FPS scene tokens are updated in every denoising pass) or "
+                                        "per-observation (once per observation: faster); default: the preset's."),
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
                                           help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
@@ -246,6 +249,8 @@ def train_ldm(
             pcfg.rotary_scale = rotary_scale
         if value_position is not None:
             pcfg.value_position = value_position
+        if fps_update is not None:
+            pcfg.fps_update = fps_update
         if "lseg" in comps:
             pcfg.backbone, pcfg.lseg_size = "lseg", lseg_size
         if backbone_weights is not None:

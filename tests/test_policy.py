@@ -100,11 +100,12 @@ def _sample_prediction():
                 rotation_scheduler=SchedulerConfig(beta_schedule="squaredcos_cap_v2", prediction_type="sample"))
 
 
-def test_tiny_batch_is_overfit_to_near_zero_loss():
+@pytest.mark.parametrize("fps_update", ["per-step", pytest.param("per-observation", marks=pytest.mark.slow)])
+def test_tiny_batch_is_overfit_to_near_zero_loss(fps_update):
     """Two samples, 600 steps: the loss falls to a few % of its start and sampled trajectories
     land within millimetres of the targets (sample prediction, as desk-cpu trains)."""
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny(embedding_dim=48, **_sample_prediction()))
+    m = DiffuserActor(_tiny(embedding_dim=48, fps_update=fps_update, **_sample_prediction()))
     batch = _batch(b=2)
     batch["trajectory_open"] = torch.tensor([0.0, 1.0]).view(2, 1, 1).expand(2, 19, 1)  # one closes, one opens
     opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
@@ -404,15 +405,16 @@ def test_value_position_policies_are_translation_invariant_and_round_trip(tmp_pa
         assert sum(p.numel() for p in plain.parameters()) < sum(p.numel() for p in m.parameters())
 
 
-@pytest.mark.parametrize("diffusion", ["action", "latent"])
-def test_noise_draws_equal_the_batch_repeated(diffusion):
+@pytest.mark.parametrize("diffusion,fps_update", [("action", "per-step"), ("latent", "per-step"),
+                                                   ("action", "per-observation"), ("latent", "per-observation")])
+def test_noise_draws_equal_the_batch_repeated(diffusion, fps_update):
     """K noise draws per observation (one encoder pass) give the loss and gradients of the batch with
     every observation repeated K times under the same noise: the same objective, cheaper."""
     from el3dd_core.vae.configuration import VAEConfig
 
     vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict() if diffusion == "latent" else None
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny(diffusion=diffusion, vae=vae, proprio="pose"))
+    m = DiffuserActor(_tiny(diffusion=diffusion, vae=vae, proprio="pose", fps_update=fps_update))
     for p in m.parameters():  # AdaLN starts at zero: perturb it so that every input matters
         p.data.add_(torch.randn_like(p) * 0.05)
     batch, k = _batch(b=3), 4
@@ -469,3 +471,56 @@ def test_samplers_ddim_zero_is_deterministic_and_the_default_is_the_trained_ddpm
     torch.testing.assert_close(swapped.alphas_cumprod, own.alphas_cumprod)
     assert inference_scheduler(own, None) == (own, 1.0)
     assert inference_scheduler(NoiseScheduler(kind="ddim", eta=0.5), "ddim")[0].cfg.eta == 0.0
+
+
+def _self_attention_calls_on_fps_tokens(m, n_traj):
+    """Counts the calls of the denoiser's first self-attention layer whose tokens are not the
+    ``n_traj`` trajectory tokens alone, i.e. that carry the FPS tokens."""
+    calls = []
+    m.denoiser.self_attn[0].register_forward_hook(lambda mod, args, out: calls.append(out.shape[1]))
+    return lambda: sum(n != n_traj for n in calls)
+
+
+@pytest.mark.parametrize("diffusion", ["action", "latent"])
+def test_fps_update_per_observation_updates_the_scene_tokens_once_per_prediction(diffusion):
+    """"per-step" (3DDA) carries the FPS tokens through self-attention in every denoising pass;
+    "per-observation" once per prediction, whatever the step count, and its plans still depend on
+    the scene: another scene, another plan."""
+    from el3dd_core.vae.configuration import VAEConfig
+
+    vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict() if diffusion == "latent" else None
+    n_traj = 2 if diffusion == "latent" else 19  # latent tokens or poses
+    for fps_update, expected in (("per-step", 25), ("per-observation", 1)):
+        torch.manual_seed(0)
+        m = DiffuserActor(_tiny(diffusion=diffusion, vae=vae, fps_update=fps_update)).eval()
+        count = _self_attention_calls_on_fps_tokens(m, n_traj)
+        _predict(m, _batch())
+        assert count() == expected, (fps_update, count())
+    for p in m.parameters():  # AdaLN starts at zero: perturb it so that every input matters
+        p.data.add_(torch.randn_like(p) * 0.05)
+    a, b = _batch(seed=0), _batch(seed=0)
+    b["rgb"] = torch.rand(b["rgb"].shape, generator=torch.Generator().manual_seed(5))
+    assert not torch.allclose(_predict(m, a)["xyz"], _predict(m, b)["xyz"], atol=1e-4)
+
+
+def test_fps_update_per_observation_is_translation_invariant_and_round_trips(tmp_path):
+    from el3dd_core.vae.configuration import VAEConfig
+
+    vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict()
+    for cfg in (_tiny(fps_update="per-observation"), _tiny(fps_update="per-observation", value_position="relative",
+                                                           diffusion="latent", vae=vae, num_branch_layers=2)):
+        torch.manual_seed(0)
+        m = DiffuserActor(cfg).eval()
+        for p in m.parameters():
+            p.data.add_(torch.randn_like(p) * 0.05)
+        a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
+        torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
+        m.save_pretrained(tmp_path / cfg.diffusion)
+        back = DiffuserActor.from_pretrained(tmp_path / cfg.diffusion)
+        assert back.cfg.fps_update == "per-observation"
+        for k, v in _predict(back, _batch()).items():
+            torch.testing.assert_close(v, a[k])
+    saved = {k: v for k, v in _tiny().to_dict().items() if k != "fps_update"}  # a config from before the field
+    assert PolicyConfig.from_dict(saved).fps_update == "per-step"
+    with pytest.raises(ValueError, match="fps_update must be one of 'per-step', 'per-observation'"):
+        _tiny(fps_update="once")

@@ -15,6 +15,7 @@ from el3dd_core.diffusion.scheduler import SchedulerConfig
 # 3DDA's CALVIN bounds for relative-to-gripper xyz (union of scenes A-D, +-0.01 m).
 CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
 BACKBONES = ("clip_rn50", "lseg", "cnn", "patch")
+FPS_UPDATES = ("per-step", "per-observation")
 
 
 @dataclass
@@ -73,6 +74,16 @@ class PolicyConfig:
         so a small model must decode where a block is from the pattern of a few heads' weights,
         while a grasp needs it within about a centimetre. Configs saved before the field existed
         load as "none", as they were trained.
+    fps_update: "per-step" (3DDA: the FPS scene tokens join the trajectory tokens in the denoiser's
+        self-attention, so every denoising pass, conditioned on its step, updates them too) or
+        "per-observation" (the FPS tokens go through the same self-attention and language layers
+        once per observation, unconditioned, and the trajectory tokens attend to themselves and to
+        those tokens layer by layer). Why: the FPS tokens are most of what the denoiser's
+        self-attention carries (72 of the desk latent policy's 76 tokens), so with K noise draws a
+        training step, and each of the 25 denoising steps of a prediction, spends most of its time
+        updating them again; computed once, they cost a K-th in training and a 25th in inference.
+        The trajectory tokens still read a scene that self-attention has put in context; only its
+        dependence on the step goes. Configs saved before the field existed load as "per-step".
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -111,6 +122,7 @@ class PolicyConfig:
         beta_schedule="squaredcos_cap_v2", prediction_type="sample", clip_sample_range=None))
     latent_position: str = "gripper"
     value_position: str = "none"
+    fps_update: str = "per-step"
     proprio: str = "position"
 
     def __post_init__(self):
@@ -157,6 +169,8 @@ class PolicyConfig:
             raise ValueError(f"latent_position must be 'gripper' or 'center', got {self.latent_position!r}")
         if self.value_position not in ("none", "relative"):
             raise ValueError(f"value_position must be 'none' or 'relative', got {self.value_position!r}")
+        if self.fps_update not in FPS_UPDATES:
+            raise ValueError(f"fps_update must be one of {', '.join(map(repr, FPS_UPDATES))}, got {self.fps_update!r}")
         if self.proprio not in ("position", "pose"):
             raise ValueError(f"proprio must be 'position' or 'pose', got {self.proprio!r}")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:

@@ -42,11 +42,12 @@ class TrajectoryDenoiser(nn.Module):
             self.rot_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, cfg.rotation_dim))
         self.rotary = RotaryPositionEncoding3D(d, cfg.rotary_scale)
 
-    def prepare(self, scene, scene_pos, gripper_pos, lang=None, gripper_state=None):
+    def prepare(self, scene, scene_pos, gripper_pos, lang=None, gripper_state=None, lang_mask=None):
         """``gripper_state`` (B, 10): world xyz, 6D rotation, open state; used when ``proprio`` is "pose".
 
         Everything that does not change across denoising steps: computed once per prediction,
-        including the keys/values of the constant contexts (scene tokens, language tokens)."""
+        including the keys/values of the constant contexts (scene tokens, language tokens, and with
+        ``fps_update`` "per-observation" the FPS tokens of every self-attention layer)."""
         rot = self.rotary
         scene_rot = rot(scene_pos)
         q = self.proprio_query.expand(scene.shape[0], -1, -1)
@@ -70,6 +71,8 @@ class TrajectoryDenoiser(nn.Module):
             ctx["latent_pos"] = anchor[:, None].expand(-1, self.cfg.vae["latent_tokens"], -1)
             ctx["latent_rot"] = rot(ctx["latent_pos"])
         ctx["scene_kv"] = [layer.context_kv(scene, scene_rot, scene_pos) for layer in self.scene_cross]
+        if self.cfg.fps_update == "per-observation":
+            ctx["fps_kv"] = self._fps_stream(fps, ctx["fps_rot"], fps_pos, lang, lang_mask)
         if lang is not None:
             lang_layers = [self.lang_cross, *self.self_lang, self.pos_lang] + ([] if self.latent else [self.rot_lang])
             ctx["lang_kv"] = [layer.context_kv(lang) for layer in lang_layers]
@@ -91,6 +94,8 @@ class TrajectoryDenoiser(nn.Module):
         for layer, kv in zip(self.scene_cross, skv):
             x = layer(x, context=ctx["scene"], signal=signal, x_rot=x_rot, c_rot=ctx["scene_rot"], kv=kv,
                       x_pos=x_pos, c_pos=ctx["scene_pos"])
+        if "fps_kv" in ctx:  # fps_update "per-observation"
+            return self._heads_over_encoded_fps(x, signal, x_rot, x_pos, ctx["fps_kv"], lang, lang_mask, lkv)
         feats = torch.cat([x, ctx["fps"]], dim=1)
         rots = tuple(torch.cat([a, c], dim=1) for a, c in zip(x_rot, ctx["fps_rot"]))
         poss = torch.cat([x_pos, ctx["fps_pos"]], dim=1)
@@ -107,6 +112,45 @@ class TrajectoryDenoiser(nn.Module):
         rot_f = self._branch(self.rot_branch, feats, signal, rots, poss, p)
         pos_f = self.pos_lang(pos_f, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 1])
         rot_f = self.rot_lang(rot_f, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[len(self.self_lang) + 2])
+        return self.pos_head(pos_f), self.rot_head(rot_f), self.open_head(pos_f)
+
+    def _fps_stream(self, fps, fps_rot, fps_pos, lang, lang_mask) -> dict:
+        """The FPS tokens through the self-attention (and language) layers once, unconditioned:
+        per layer, their keys and values as the trajectory tokens will read them. A branch's
+        last layer's FPS outputs would be read by nothing, so they are not computed."""
+        kv = {"self": []}
+        for i, layer in enumerate(self.self_attn):
+            kv["self"].append(layer.context_kv(fps, fps_rot, fps_pos))
+            fps = layer(fps, x_rot=fps_rot, x_pos=fps_pos)
+            if i < len(self.self_lang):
+                fps = self.self_lang[i](fps, context=lang, context_mask=lang_mask)
+        for name in ("pos_branch",) if self.latent else ("pos_branch", "rot_branch"):
+            feats, kv[name] = fps, []
+            for i, layer in enumerate(getattr(self, name)):
+                kv[name].append(layer.context_kv(feats, fps_rot, fps_pos))
+                if i + 1 < len(getattr(self, name)):
+                    feats = layer(feats, x_rot=fps_rot, x_pos=fps_pos)
+        return kv
+
+    def _heads_over_encoded_fps(self, x, signal, x_rot, x_pos, fps_kv, lang, lang_mask, lkv):
+        """``forward`` after the scene cross-attention with ``fps_update`` "per-observation": the
+        trajectory tokens attend to themselves and to each layer's FPS keys and values."""
+        for i, layer in enumerate(self.self_attn):
+            x = layer(x, signal=signal, x_rot=x_rot, x_pos=x_pos, extra_kv=fps_kv["self"][i])
+            if i < len(self.self_lang):
+                x = self.self_lang[i](x, context=lang, signal=signal, context_mask=lang_mask, kv=lkv[1 + i])
+
+        def branch(name):
+            f = x
+            for layer, kv in zip(getattr(self, name), fps_kv[name]):
+                f = layer(f, signal=signal, x_rot=x_rot, x_pos=x_pos, extra_kv=kv)
+            return f
+
+        n = len(self.self_lang)
+        pos_f = self.pos_lang(branch("pos_branch"), context=lang, signal=signal, context_mask=lang_mask, kv=lkv[n + 1])
+        if self.latent:
+            return self.latent_head(pos_f), None, None
+        rot_f = self.rot_lang(branch("rot_branch"), context=lang, signal=signal, context_mask=lang_mask, kv=lkv[n + 2])
         return self.pos_head(pos_f), self.rot_head(rot_f), self.open_head(pos_f)
 
     @staticmethod

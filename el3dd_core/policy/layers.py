@@ -132,14 +132,21 @@ class AttentionLayer(nn.Module):
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None,
-                x_pos=None, c_pos=None):
+                x_pos=None, c_pos=None, extra_kv=None):
         """``queries``: in self-attention, return only the first ``queries`` tokens (all still
         serve as keys and values): exact, and cheaper when the rest would be discarded.
-        ``x_pos``/``c_pos``: the tokens' xyz, read by value-position attention only."""
+        ``x_pos``/``c_pos``: the tokens' xyz, read by value-position attention only.
+        ``extra_kv``: in self-attention, keys and values (``project_kv``) of other tokens, computed
+        elsewhere, that the tokens attend to beside themselves (``fps_update`` "per-observation")."""
         q = x if self.adaln is None else self.adaln(x, signal)
         ctx = q if context is None else context
         c_rot = x_rot if context is None else c_rot
         c_pos = x_pos if context is None else c_pos
+        if extra_kv is not None:
+            if context is not None or kv is not None:
+                raise ValueError("extra_kv extends self-attention: it takes no context or kv")
+            own = self.attn.project_kv(q, x_rot, x_pos)
+            kv = tuple(torch.cat([a, b], dim=2) for a, b in zip(own, extra_kv))
         if queries is not None:
             x, q = x[:, :queries], q[:, :queries]
             x_rot = None if x_rot is None else tuple(r[:, :queries] for r in x_rot)
@@ -169,8 +176,9 @@ class Block(nn.Module):
         self.ffn = FeedForwardLayer(dim, conditioned=conditioned)
 
     def forward(self, x, context=None, signal=None, x_rot=None, c_rot=None, context_mask=None, kv=None, queries=None,
-                x_pos=None, c_pos=None):
-        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask, kv, queries, x_pos, c_pos), signal)
+                x_pos=None, c_pos=None, extra_kv=None):
+        return self.ffn(self.attn(x, context, signal, x_rot, c_rot, context_mask, kv, queries, x_pos, c_pos, extra_kv),
+                        signal)
 
     def context_kv(self, context, c_rot=None, c_pos=None):
         return self.attn.attn.project_kv(context, c_rot, c_pos)

@@ -81,7 +81,7 @@ class DiffuserActor(nn.Module):
     def encode(self, inputs: dict) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
         scene, pos, lang, mask = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"],
                                               inputs["features"], inputs.get("sbert"))
-        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang, inputs.get("gripper_state")), lang, mask
+        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang, inputs.get("gripper_state"), mask), lang, mask
 
     # ------------------------------------------------------------ training
     def forward(self, batch: dict, text_key: str, noise: tuple | None = None, sbert_key: str | None = None) -> dict:
