@@ -14,7 +14,8 @@ trains two policies at once, one thread each.
 A variant with K noise draws is reported under ``"patch"`` (K = 1) or ``"patch/draws=K"``; its
 ``step_ms_per_sample`` is per observation (each with K diffusion steps). ``--compile eager,compiled``
 also times each variant through ``torch.compile`` (``train-ldm --compile compiled``), reported with
-``"/compiled"`` appended; its compile happens in the untimed first round.
+``"/compiled"`` appended; its compile happens in the untimed first round. ``--fps-updates
+per-step,per-observation`` times both ``fps_update`` settings (``"/fps=per-observation"`` appended).
 
     python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8 --backbones patch --noise-draws 4 \
         --threads 2 --compile eager,compiled --out benchmarks/results/desk_train_step_compile.json
@@ -38,7 +39,7 @@ import numpy as np
 import torch
 
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
-from el3dd_core.policy.configuration import preset
+from el3dd_core.policy.configuration import FPS_UPDATES, preset
 from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.checkpoint import make_optimizer
 from el3dd_core.training.train_policy import COMPILE_MODES, _collate, split_files
@@ -55,6 +56,7 @@ def main() -> None:
     ap.add_argument("--backbones", default="cnn,patch", help="Comma list of desk-cpu image backbones to time.")
     ap.add_argument("--noise-draws", default="1", help="Comma list of noise draws per observation.")
     ap.add_argument("--compile", default="eager", help="Comma list of eager, compiled.")
+    ap.add_argument("--fps-updates", default="per-step", help="Comma list of per-step, per-observation (fps_update).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -71,13 +73,17 @@ def main() -> None:
     modes = args.compile.split(",")
     if any(m not in COMPILE_MODES for m in modes):
         raise SystemExit(f"--compile {args.compile!r}: give any of {', '.join(COMPILE_MODES)}")
-    variants = {(name if k == 1 else f"{name}/draws={k}") + ("/compiled" if m == "compiled" else ""): (name, k, m)
-                for name in args.backbones.split(",") for k in draws for m in modes}
+    updates = args.fps_updates.split(",")
+    if any(u not in FPS_UPDATES for u in updates):
+        raise SystemExit(f"--fps-updates {args.fps_updates!r}: give any of {', '.join(FPS_UPDATES)}")
+    variants = {(name if k == 1 else f"{name}/draws={k}") + ("/compiled" if m == "compiled" else "")
+                + ("" if u == "per-step" else f"/fps={u}"): (name, k, m, u)
+                for name in args.backbones.split(",") for k in draws for m in modes for u in updates}
     backbones = list(variants)
     models, opts, nets = {}, {}, {}
     for name in backbones:  # the same batches time every variant, interleaved: a fair same-run comparison
         cfg = preset("desk-cpu")
-        cfg.backbone = variants[name][0]
+        cfg.backbone, cfg.fps_update = variants[name][0], variants[name][3]
         cfg.text_dim = cfg.sbert_dim = int(disk[0][key].shape[-1])
         cfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
         cfg.diffusion, cfg.vae = "latent", VAEConfig(num_poses=cfg.num_poses).to_dict()
@@ -90,6 +96,7 @@ def main() -> None:
         disk._file(fi)
     g = torch.Generator().manual_seed(0)
     report = {"benchmark": "desk_train_step", "data": str(args.data), "threads": args.threads, "compile": modes,
+              "fps_updates": updates,
               "preset": "desk-cpu", "diffusion": "latent + sbert", "samples": len(disk), "backbones": {}}
     for b in (int(x) for x in args.batches.split(",")):
         load_disk, load_ram, step = [], [], {name: [] for name in backbones}
