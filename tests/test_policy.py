@@ -384,22 +384,29 @@ def test_value_position_attention_learns_to_point_at_a_marked_token():
     assert pointer < 0.1 and plain > 3 * pointer, (pointer, plain)
 
 
+def _assert_translation_invariant_and_round_trips(cfg: PolicyConfig, path) -> DiffuserActor:
+    """A policy with perturbed weights (AdaLN starts at zero: so that every path matters) plans the
+    same from a translated scene and gripper, and plans the same again after save/load at ``path``."""
+    torch.manual_seed(0)
+    m = DiffuserActor(cfg).eval()
+    for p in m.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
+    torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
+    m.save_pretrained(path)
+    back = DiffuserActor.from_pretrained(path)
+    for k, v in _predict(back, _batch()).items():
+        torch.testing.assert_close(v, a[k])
+    return m
+
+
 def test_value_position_policies_are_translation_invariant_and_round_trip(tmp_path):
     from el3dd_core.vae.configuration import VAEConfig
 
     vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict()
     for cfg in (_tiny(value_position="relative"), _tiny(value_position="relative", diffusion="latent", vae=vae)):
-        torch.manual_seed(0)
-        m = DiffuserActor(cfg).eval()
-        for p in m.parameters():  # AdaLN starts at zero: perturb it so that every path matters
-            p.data.add_(torch.randn_like(p) * 0.05)
-        a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
-        torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
-        m.save_pretrained(tmp_path / cfg.diffusion)
-        back = DiffuserActor.from_pretrained(tmp_path / cfg.diffusion)
-        assert back.cfg.value_position == "relative"
-        for k, v in _predict(back, _batch()).items():
-            torch.testing.assert_close(v, a[k])
+        m = _assert_translation_invariant_and_round_trips(cfg, tmp_path / cfg.diffusion)
+        assert DiffuserActor.from_pretrained(tmp_path / cfg.diffusion).cfg.value_position == "relative"
         torch.manual_seed(0)
         plain = DiffuserActor(PolicyConfig.from_dict({**cfg.to_dict(), "value_position": "none"}))
         assert sum(p.numel() for p in plain.parameters()) < sum(p.numel() for p in m.parameters())
@@ -509,17 +516,8 @@ def test_fps_update_per_observation_is_translation_invariant_and_round_trips(tmp
     vae = VAEConfig(width=32, num_layers=1, latent_tokens=2, latent_dim=4).to_dict()
     for cfg in (_tiny(fps_update="per-observation"), _tiny(fps_update="per-observation", value_position="relative",
                                                            diffusion="latent", vae=vae, num_branch_layers=2)):
-        torch.manual_seed(0)
-        m = DiffuserActor(cfg).eval()
-        for p in m.parameters():
-            p.data.add_(torch.randn_like(p) * 0.05)
-        a, b = _predict(m, _batch(shift=0.0)), _predict(m, _batch(shift=0.25))
-        torch.testing.assert_close(a["xyz"], b["xyz"], atol=1e-4, rtol=1e-4)
-        m.save_pretrained(tmp_path / cfg.diffusion)
-        back = DiffuserActor.from_pretrained(tmp_path / cfg.diffusion)
-        assert back.cfg.fps_update == "per-observation"
-        for k, v in _predict(back, _batch()).items():
-            torch.testing.assert_close(v, a[k])
+        _assert_translation_invariant_and_round_trips(cfg, tmp_path / cfg.diffusion)
+        assert DiffuserActor.from_pretrained(tmp_path / cfg.diffusion).cfg.fps_update == "per-observation"
     saved = {k: v for k, v in _tiny().to_dict().items() if k != "fps_update"}  # a config from before the field
     assert PolicyConfig.from_dict(saved).fps_update == "per-step"
     with pytest.raises(ValueError, match="fps_update must be one of 'per-step', 'per-observation'"):
