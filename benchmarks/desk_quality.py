@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from el3dd_core.diffusion.scheduler import SAMPLERS
-from el3dd_core.policy.configuration import preset
+from el3dd_core.policy.configuration import FPS_UPDATES, preset
 from el3dd_core.training.train_policy import COMPILE_MODES
 from report import emit
 
@@ -45,6 +45,25 @@ def chain_successes(folder: Path) -> list[int]:
     return [done[i] for i in sorted(done)]
 
 
+def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list[str]:
+    """The train-ldm command of policy ``name`` ("el3dd" or "baseline") under ``args.work``; resumes
+    a run that has started."""
+    w = args.work
+    extra = ["--vae", str(w / "vae"), "--components", "sbert"] if name == "el3dd" else []
+    resume = ["--resume"] if (w / name / "train_config.json").exists() else []
+    return (el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
+                     "--steps", str(args.steps), "--max-minutes", str(args.minutes), "--val-every", "1000",
+                     "--checkpoint-every", "500", "--ema", str(args.ema), "--lr", str(args.lr),
+                     "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
+                     "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
+                     "--observations", args.observations, "--instructions", args.instructions,
+                     "--noise-draws", str(args.noise_draws), "--compile", args.compile, "--seed", str(args.train_seed)]
+            + (["--backbone", args.backbone] if args.backbone else [])
+            + (["--value-position", args.value_position] if args.value_position else [])
+            + (["--fps-update", args.fps_update] if args.fps_update else [])
+            + extra + resume)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
@@ -59,6 +78,10 @@ def main() -> None:
                     help="Step count of each policy (the clock stops it first unless it fits --minutes); the horizon "
                          "of a cosine schedule.")
     ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--train-seed", type=int, default=0,
+                    help="train-ldm --seed of both policies (initial weights, batch order, noises); the evaluation's "
+                         "seeds stay CALVIN's, so two seeds of one recipe are paired on the same chains. Why: whole "
+                         "tasks are learnt or not from one hour to the next (session 25), so a recipe needs two seeds.")
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
     ap.add_argument("--warmup-steps", type=int, default=0)
@@ -79,7 +102,7 @@ def main() -> None:
                     help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
     ap.add_argument("--value-position", default=None, choices=("none", "relative"),
                     help="Both policies' value_position (default: the desk-cpu preset's).")
-    ap.add_argument("--fps-update", default=None, choices=("per-step", "per-observation"),
+    ap.add_argument("--fps-update", default=None, choices=FPS_UPDATES,
                     help="Both policies' fps_update (train-ldm --fps-update; default: the desk-cpu preset's).")
     ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
                     help="The trajectories the VAE is trained on when --work has none yet (default: --observations; "
@@ -111,21 +134,8 @@ def main() -> None:
     if not (w / "vae" / "final" / "metrics.json").exists():
         vae_obs = args.vae_observations or args.observations
         _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", vae_obs]], dict(os.environ))
-    train = []
-    for name, extra in (("el3dd", ["--vae", str(w / "vae"), "--components", "sbert"]), ("baseline", [])):
-        if name in names and not (w / name / "final" / "model.safetensors").exists():
-            resume = ["--resume"] if (w / name / "train_config.json").exists() else []
-            train.append(el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
-                                  "--steps", str(args.steps), "--max-minutes", str(args.minutes), "--val-every", "1000",
-                                  "--checkpoint-every", "500", "--ema", str(args.ema), "--lr", str(args.lr),
-                                  "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
-                                  "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
-                                  "--observations", args.observations, "--instructions", args.instructions,
-                                  "--noise-draws", str(args.noise_draws), "--compile", args.compile]
-                                 + (["--backbone", args.backbone] if args.backbone else [])
-                                 + (["--value-position", args.value_position] if args.value_position else [])
-                                 + (["--fps-update", args.fps_update] if args.fps_update else [])
-                                 + extra + resume)
+    train = [train_command(args, name, el3dd) for name in ("el3dd", "baseline")
+             if name in names and not (w / name / "final" / "model.safetensors").exists()]
     if args.training == "together":
         _run_all(train, env)
     else:
@@ -149,6 +159,7 @@ def main() -> None:
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
               "training": args.training, "threads_each": threads, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
+              "train_seed": args.train_seed,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "instructions": args.instructions, "noise_draws": args.noise_draws, "compile": args.compile,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,

@@ -1,4 +1,5 @@
-"""benchmarks/desk_quality.py: refuses a bad --policies before it trains or evaluates anything."""
+"""benchmarks/desk_quality.py: refuses a bad --policies before it trains or evaluates anything; the train-ldm
+commands it runs."""
 
 import subprocess
 import sys
@@ -28,3 +29,31 @@ def test_chain_successes_are_listed_by_chain_index(tmp_path, monkeypatch):
     rows = [{"index": i, "success": s} for i, s in ((2, 0), (0, 3), (1, 1))]
     (tmp_path / "chains-0-of-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert bench.chain_successes(tmp_path) == [3, 1, 0]
+
+
+def _bench(monkeypatch):
+    import importlib
+
+    monkeypatch.syspath_prepend(str(SCRIPT.parent))
+    return importlib.import_module("desk_quality")
+
+
+def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, monkeypatch):
+    import argparse
+
+    bench = _bench(monkeypatch)
+    args = argparse.Namespace(work=tmp_path, data=tmp_path / "d", steps=10, minutes=1.0, ema=0.9997, lr=3e-4,
+                              batch_size=8, memory_cache_gb=0.0, lr_schedule="constant", warmup_steps=0,
+                              observations="mixed", instructions="paraphrases", noise_draws=8, compile="eager",
+                              train_seed=3, backbone=None, value_position=None, fps_update="per-observation")
+    el3dd = bench.train_command(args, "el3dd", ["el3dd"])
+    base = bench.train_command(args, "baseline", ["el3dd"])
+    for cmd in (el3dd, base):
+        assert cmd[cmd.index("--seed") + 1] == "3"
+        assert cmd[cmd.index("--fps-update") + 1] == "per-observation"
+        assert "--resume" not in cmd
+    assert el3dd[el3dd.index("--vae") + 1] == str(tmp_path / "vae") and "--vae" not in base
+    (tmp_path / "el3dd").mkdir()
+    (tmp_path / "el3dd" / "train_config.json").write_text("{}")
+    assert bench.train_command(args, "el3dd", ["el3dd"])[-1] == "--resume"
+    assert "--resume" not in bench.train_command(args, "baseline", ["el3dd"])
