@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+TASKS = ("open_drawer", "move_slider_left", "turn_on_led", "lift_red_block_table", "push_into_drawer")
 CONFIG = {"env": "desk", "chains": 4, "seed": 0, "step_budget": 360, "calvin_config": None}
 
 
@@ -20,12 +21,12 @@ def bench(monkeypatch):
 
 
 def _evaluation(folder: Path, successes: dict[int, int], **config) -> Path:
-    """An `el3dd evaluate` folder: chain i solves its first successes[i] subtasks of task t<k>."""
+    """An `el3dd evaluate` folder: chain i solves its first successes[i] subtasks, the k-th of task TASKS[k]."""
     folder.mkdir(parents=True)
     (folder / "eval_config.json").write_text(json.dumps({**CONFIG, "policy": str(folder), **config}))
     lines = []
     for i, s in successes.items():
-        subtasks = [{"task": f"t{k}", "success": k < s, "steps": 200 if k == 0 else 50} for k in range(min(s + 1, 5))]
+        subtasks = [{"task": TASKS[k], "success": k < s, "steps": 200 if k == 0 else 50} for k in range(min(s + 1, 5))]
         lines.append(json.dumps({"index": i, "success": s, "subtasks": subtasks}))
     (folder / "chains-0-of-1.jsonl").write_text("\n".join(lines) + "\n")
     return folder
@@ -42,13 +43,13 @@ def test_exact_mcnemar_matches_the_binomial_by_hand(bench):
 def test_pairs_by_chain_index_over_the_common_chains(bench, tmp_path):
     a = _evaluation(tmp_path / "a", {0: 2, 1: 0, 2: 1, 3: 0})
     b = _evaluation(tmp_path / "b", {2: 0, 0: 1, 1: 3})  # chain 3 not finished: left out
-    r = bench.pair(bench.load(a), bench.load(b))
+    r = bench.pair(bench.read_evaluation(a), bench.read_evaluation(b))
     assert r["chains"] == 3
     assert (r["first_only_A"], r["first_only_B"], r["both"]) == (1, 1, 1)
     assert r["A"]["success"] == [round(2 / 3, 3), round(1 / 3, 3), 0.0, 0.0, 0.0] and r["A"]["avg_len"] == 1.0
     assert r["B"]["avg_len"] == round(4 / 3, 3)
-    ta = r["per_task"]["A"]
-    assert ta["tasks"] == {"t0": "2/3", "t1": "1/2", "t2": "0/1"}
+    ta = r["A"]
+    assert ta["tasks"] == {"open_drawer": "2/3", "move_slider_left": "1/2", "turn_on_led": "0/1"}
     assert ta["solved"] == 3 and ta["attempted"] == 6 and ta["solved_after_120_steps"] == 2
 
 
@@ -56,10 +57,10 @@ def test_evaluations_of_other_chains_are_refused(bench, tmp_path):
     a = _evaluation(tmp_path / "a", {0: 1})
     b = _evaluation(tmp_path / "b", {0: 1}, chains=20)
     with pytest.raises(ValueError, match="chains differ"):
-        bench.pair(bench.load(a), bench.load(b))
+        bench.pair(bench.read_evaluation(a), bench.read_evaluation(b))
     c = _evaluation(tmp_path / "c", {1: 1})
     with pytest.raises(ValueError, match="no finished chain in common"):
-        bench.pair(bench.load(a), bench.load(c))
+        bench.pair(bench.read_evaluation(a), bench.read_evaluation(c))
 
 
 def test_a_folder_that_is_not_an_evaluation_is_one_line(tmp_path):
@@ -68,7 +69,7 @@ def test_a_folder_that_is_not_an_evaluation_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, str(BENCHMARKS / "desk_pair.py"), str(a), str(tmp_path / "empty")],
                        capture_output=True, text=True)
     assert r.returncode == 1
-    assert r.stderr.strip() == f"{tmp_path / 'empty'}: no eval_config.json (not an `el3dd evaluate` output folder)"
+    assert r.stderr.strip() == f"{tmp_path / 'empty'}: no eval_config.json (not an el3dd evaluation folder)"
     out = tmp_path / "pair.json"
     r = subprocess.run([sys.executable, str(BENCHMARKS / "desk_pair.py"), str(a), str(a), "--out", str(out)],
                        capture_output=True, text=True)

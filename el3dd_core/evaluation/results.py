@@ -94,19 +94,31 @@ def check_config(out: Path, config: dict) -> None:
         write_json(path, config)
 
 
+def read_evaluation(folder: Path) -> tuple[dict, dict[int, dict]]:
+    """An evaluation folder's pinned config and its finished chains (all shards' logs) by chain index."""
+    folder = Path(folder)
+    cfg_path = folder / "eval_config.json"
+    if not cfg_path.exists():
+        raise ResultsError(f"{folder}: no eval_config.json (not an el3dd evaluation folder)")
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except json.JSONDecodeError as e:
+        raise ResultsError(f"{cfg_path}: not JSON ({e.msg})") from None
+    records: dict[int, dict] = {}
+    for f in sorted(folder.glob("chains-*-of-*.jsonl")):
+        for r in read_chains(f):
+            records.setdefault(r["index"], r)
+    return cfg, records
+
+
 def merge(dirs: list[Path], out: Path) -> dict:
     """Merge the shard logs of one evaluation (any number of folders) into ``out/results.json``."""
     configs, records = [], {}
     for d in dirs:
-        d = Path(d)
-        cfg_path = d / "eval_config.json"
-        if not cfg_path.exists():
-            raise ResultsError(f"{d}: no eval_config.json (not an el3dd evaluation folder)")
-        cfg = json.loads(cfg_path.read_text())
-        configs.append((d, cfg))
-        for f in sorted(d.glob("chains-*-of-*.jsonl")):
-            for r in read_chains(f):
-                records.setdefault(r["index"], r)
+        cfg, found = read_evaluation(d)
+        configs.append((Path(d), cfg))
+        for i, r in found.items():
+            records.setdefault(i, r)
     base = {k: v for k, v in configs[0][1].items() if k != "shard"}
     for d, cfg in configs[1:]:
         other = {k: v for k, v in cfg.items() if k != "shard"}
