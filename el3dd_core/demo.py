@@ -43,7 +43,8 @@ class DemoConfig:
     optimisation (the keypose error of a 60-minute desk policy jumped between 77 and 110 mm from
     one checkpoint to the next), and their average solved twice as many first subtasks (session 6).
     observations / noise_draws: train-ldm's ``--observations`` (the VAE is trained on the same) and
-    ``--noise-draws``; "mixed" and 4 are the best desk hour's recipe (sessions 11 and 16).
+    ``--noise-draws``; "mixed" and 8 (with the desk-cpu preset's FPS tokens once per observation) are
+    the desk recipe that held over two training seeds (sessions 11, 24 and 26).
     plan_pace: metres per env step at which the evaluated plans are executed (``evaluate --plan-pace``);
     None executes every pose of a plan, one per step, as 3DDA. Why 0.012: the desk expert's pace;
     one pose per step made the desk policies creep (session 17: 23 % -> 49 % success@1 for one policy).
@@ -60,7 +61,7 @@ class DemoConfig:
     chain_length: int = 5
     ema_decay: float = 0.9997
     observations: str = "mixed"
-    noise_draws: int = 4
+    noise_draws: int = 8
     plan_pace: float | None = 0.012
 
     def __post_init__(self):

@@ -24,10 +24,13 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     assert (tmp_path / "demo" / "chain_0000.rrd").exists() and s["results"]["chains"] == 2
     assert s["policy"] == str(tmp_path / "demo" / "policy" / "final_ema")  # the EMA weights are evaluated
     results = json.loads((tmp_path / "demo" / "eval" / "results.json").read_text())
-    # the best desk recipe reaches the stages: paced execution, mixed observations, four noise draws
+    # the desk recipe that held over two seeds reaches the stages: paced execution, mixed observations,
+    # eight noise draws, the FPS tokens once per observation (the desk-cpu preset)
     assert json.loads((tmp_path / "demo" / "eval" / "eval_config.json").read_text())["plan_pace"] == 0.012
     trained = json.loads((tmp_path / "demo" / "policy" / "train_config.json").read_text())["train"]
-    assert trained["observations"] == "mixed" and trained["noise_draws"] == 4
+    assert trained["observations"] == "mixed" and trained["noise_draws"] == 8
+    saved = json.loads((tmp_path / "demo" / "policy" / "final" / "config.json").read_text())
+    assert saved["fps_update"] == "per-observation"
     spent = json.loads((tmp_path / "demo" / "demo.json").read_text())
     assert set(spent["stage_seconds"]) == {"collect", "preprocess", "train-vae", "train-ldm", "evaluate", "visualize"}
     assert spent["train_minutes"] == 0.1

@@ -84,6 +84,9 @@ class PolicyConfig:
         updating them again; computed once, they cost a K-th in training and a 25th in inference.
         The trajectory tokens still read a scene that self-attention has put in context; only its
         dependence on the step goes. Configs saved before the field existed load as "per-step".
+        The ``desk-cpu`` preset uses "per-observation": with 8 noise draws, two desk hours of two
+        training seeds solved 45 % and 44 % of CALVIN's 100 first subtasks against 34 % for
+        "per-step" with 4 (docs/benchmarks.md, sessions 24 and 26); ``3dda-calvin`` keeps 3DDA's.
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -212,6 +215,7 @@ PRESETS = {
         embedding_dim=96, num_heads=4, backbone="patch", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
         num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0,
+        fps_update="per-observation",  # the desk's best hour over two training seeds (sessions 24, 26)
     ),
 }
 
