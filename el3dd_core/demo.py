@@ -89,10 +89,12 @@ class DemoConfig:
         ``spent_s`` (the stages before training) and the evaluation's estimate, at most half the budget
         and at least a minute. Why the estimate is 2 x a collected episode's seconds per chain: both are
         the simulator's stepping on the same workers; session 18 measured 7.8 s per evaluated (paced) chain
-        against 4.5 s per collected episode. Plus 30 s for the recording."""
+        against 4.5 s per collected episode. Plus 30 s for the recording, and 45 s for what no stage
+        times (start-up, loading models between stages, exit): session 27's demo spent 44.5 s of its
+        29.85 minutes outside its stages, so without them the demo ended on its budget's edge."""
         if self.train_minutes is not None:
             return self.train_minutes
-        reserve_s = max(120.0, 2.0 * self.chains * collect_s_per_episode) + 30.0
+        reserve_s = max(120.0, 2.0 * self.chains * collect_s_per_episode) + 30.0 + 45.0
         left_min = (60 * self.minutes - spent_s - reserve_s) / 60
         cap = self.max_train_minutes
         return max(min(1.0, cap), min(cap, left_min))

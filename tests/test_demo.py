@@ -45,8 +45,9 @@ def test_demo_config_derives_the_budget():
     assert cfg.episodes == 60 and cfg.train_minutes is None and cfg.max_train_minutes == 15
     # session 18's machine: collect 4.5 s per episode, 5.7 minutes before training -> the whole 15 minutes
     assert cfg.training_minutes(5.7 * 60, 4.5) == 15
-    # a machine at half the speed: 11.4 minutes spent, 9 s per episode -> 30 - 11.4 - (6 + 0.5) = 12.1 minutes
-    assert cfg.training_minutes(11.4 * 60, 9.0) == pytest.approx(12.1)
+    # a machine at half the speed: 11.4 minutes spent, 9 s per episode
+    # -> 30 - 11.4 - (6 evaluating + 0.5 recording + 0.75 unstaged) = 11.35 minutes
+    assert cfg.training_minutes(11.4 * 60, 9.0) == pytest.approx(11.35)
     assert cfg.training_minutes(29 * 60, 9.0) == 1.0  # overspent: a minute, so that there is a policy at all
     assert DemoConfig(minutes=1).training_minutes(0.0, 1.0) == 0.5  # never above half the budget
     assert DemoConfig(minutes=30, train_minutes=3).training_minutes(29 * 60, 9.0) == 3  # fixed: kept
