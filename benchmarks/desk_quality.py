@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from el3dd_core.diffusion.scheduler import SAMPLERS
-from el3dd_core.policy.configuration import FPS_UPDATES, preset
+from el3dd_core.policy.configuration import FPS_UPDATES, PROPRIOS, preset
 from el3dd_core.training.train_policy import COMPILE_MODES
 from report import emit
 
@@ -61,6 +61,7 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
             + (["--backbone", args.backbone] if args.backbone else [])
             + (["--value-position", args.value_position] if args.value_position else [])
             + (["--fps-update", args.fps_update] if args.fps_update else [])
+            + (["--proprio", args.proprio] if args.proprio else [])
             + extra + resume)
 
 
@@ -104,6 +105,8 @@ def main() -> None:
                     help="Both policies' value_position (default: the desk-cpu preset's).")
     ap.add_argument("--fps-update", default=None, choices=FPS_UPDATES,
                     help="Both policies' fps_update (train-ldm --fps-update; default: the desk-cpu preset's).")
+    ap.add_argument("--proprio", default=None, choices=PROPRIOS,
+                    help="Both policies' gripper input (train-ldm --proprio; default: the desk-cpu preset's).")
     ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
                     help="The trajectories the VAE is trained on when --work has none yet (default: --observations; "
                          "sessions 5-14 trained it on keyposes).")
@@ -166,6 +169,7 @@ def main() -> None:
               "candidates": args.candidates, "plan_pace": args.plan_pace, "sampler": args.sampler, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,
               "fps_update": args.fps_update or preset("desk-cpu").fps_update,
+              "proprio": args.proprio or preset("desk-cpu").proprio,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "bound_chains": bounds if refs else None,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}

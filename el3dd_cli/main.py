@@ -186,7 +186,8 @@ def train_ldm(
                                      help="eager, or compiled (torch.compile of the training step: faster per step; "
                                           "the first step compiles, minutes on a CPU without inductor's cache)."),
     proprio: str = typer.Option(None, "--proprio",
-                                help="Gripper input: position (3DDA) or pose (+ rotation, open state); default: the preset's."),
+                                help="Gripper input: position (3DDA), pose (+ world xyz, rotation, open state) or pose-width "
+                                     "(+ the finger width); default: the preset's."),
     backbone: str = typer.Option(None, "--backbone",
                                  help="Image backbone: cnn or patch (trained from scratch), clip_rn50 (frozen CLIP "
                                       "trunk + FPN); lseg comes with --components lseg; default: the preset's."),

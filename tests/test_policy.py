@@ -19,10 +19,10 @@ def _tiny(**kw) -> PolicyConfig:
 def _batch(b=2, size=32, seed=0, shift=0.0):
     g = torch.Generator().manual_seed(seed)
     pcd = torch.rand(b, 2, 3, size, size, generator=g) * 0.4 + torch.tensor([0.0, -0.1, 0.45]).view(1, 1, 3, 1, 1)
-    grip = torch.cat([torch.tensor([[0.1, -0.1, 0.6]]).expand(b, 3), torch.zeros(b, 7)], -1)[:, None]
+    grip = torch.cat([torch.tensor([[0.1, -0.1, 0.6]]).expand(b, 3), torch.zeros(b, 8)], -1)[:, None]  # gripper_state's 11
     traj = torch.randn(b, 19, 9, generator=g) * 0.05
     return {"rgb": torch.rand(b, 2, 3, size, size, generator=g), "pcd": pcd + shift,
-            "curr_gripper": grip + torch.cat([torch.full((3,), shift), torch.zeros(7)]),
+            "curr_gripper": grip + torch.cat([torch.full((3,), shift), torch.zeros(8)]),
             "text": torch.randn(b, 6, 16, generator=g), "text_mask": torch.ones(b, 6, dtype=torch.bool),
             "trajectory": traj, "trajectory_open": (torch.rand(b, 19, 1, generator=g) > 0.5).float()}
 
@@ -64,6 +64,32 @@ def test_pose_proprio_sees_the_gripper_state():
         closed["curr_gripper"][..., 9] = 1.0
         a, b = _predict(m, batch), _predict(m, closed)
         assert (not torch.allclose(a["xyz"], b["xyz"], atol=1e-5)) == differs, proprio
+
+
+def test_pose_width_proprio_sees_the_finger_width_and_pose_does_not():
+    """The 11th gripper-state value (finger width) changes a "pose-width" plan, never a "pose" one:
+    "pose" policies trained before the width existed read the same 10 values as before."""
+    torch.manual_seed(0)
+    for proprio, differs in (("pose-width", True), ("pose", False)):
+        m = DiffuserActor(_tiny(proprio=proprio))
+        for p in m.parameters():
+            p.data.add_(torch.randn_like(p) * 0.05)
+        m.eval()
+        batch = _batch()
+        holding = {**batch, "curr_gripper": batch["curr_gripper"].clone()}
+        holding["curr_gripper"][..., 10] = 0.45  # 36 mm between the fingers: a handle
+        a, b = _predict(m, batch), _predict(m, holding)
+        assert (not torch.allclose(a["xyz"], b["xyz"], atol=1e-5)) == differs, proprio
+
+
+def test_pose_width_proprio_refuses_a_state_without_the_width():
+    m = DiffuserActor(_tiny(proprio="pose-width")).eval()
+    batch = _batch()
+    batch["curr_gripper"] = batch["curr_gripper"][..., :10]
+    with pytest.raises(ValueError, match="'pose-width': it needs 11 gripper-state values"):
+        _predict(m, batch)
+    with pytest.raises(ValueError, match="proprio must be one of position, pose, pose-width, got 'width'"):
+        _tiny(proprio="width")
 
 
 def test_save_load_round_trip(tmp_path):

@@ -54,7 +54,7 @@ def test_dataset_samples(processed):
     ds = EpisodeDataset(dst, DatasetConfig(embeddings=names))
     s = ds[0]
     assert s["rgb"].shape == (2, 3, 160, 160) and s["pcd"].shape == (2, 3, 160, 160)
-    assert s["trajectory"].shape == (19, 9) and s["trajectory_open"].shape == (19, 1) and s["curr_gripper"].shape == (1, 10)
+    assert s["trajectory"].shape == (19, 9) and s["trajectory_open"].shape == (19, 1) and s["curr_gripper"].shape == (1, 11)
     assert s[f"text_{names[0]}"].shape == (384,)
     assert s[f"text_{names[1]}"].shape == (77, 32) and s[f"text_{names[1]}_mask"].sum() >= 3
     # Points lie in the workspace (static camera sees the table at z ~ 0.44).

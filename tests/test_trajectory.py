@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from el3dd_core.geometry.trajectory import keyposes, relative_targets, resample
+from el3dd_core.geometry.rotations import euler_to_6d
+from el3dd_core.geometry.trajectory import gripper_state, keyposes, relative_targets, resample
 
 
 def _segment():
@@ -74,3 +75,14 @@ def test_bad_range():
     pos, euler, grip = _segment()
     with pytest.raises(ValueError):
         resample(pos, euler, grip, 30, 30)
+
+
+def test_gripper_state_is_pose_open_state_and_finger_width():
+    robot_obs = np.array([0.1, -0.2, 0.5, 3.1, -0.1, 1.5, 0.036, *np.zeros(7), -1.0])
+    st = gripper_state(robot_obs)
+    assert st.shape == (11,) and st.dtype == np.float32
+    np.testing.assert_allclose(st[:3], robot_obs[:3], rtol=1e-6)
+    np.testing.assert_allclose(st[3:9], euler_to_6d(robot_obs[3:6]), rtol=1e-6, atol=1e-7)
+    assert st[9] == 0.0 and st[10] == pytest.approx(0.45)  # closed (action -1), 36 mm of 80
+    robot_obs[14] = 1.0
+    assert gripper_state(robot_obs)[9] == 1.0

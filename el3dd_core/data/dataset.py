@@ -22,8 +22,7 @@ import torch.nn.functional as F
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.embeddings import read_embeddings
 from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.geometry.rotations import euler_to_6d
-from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
+from el3dd_core.geometry.trajectory import gripper_state, sample_intervals, sample_targets
 
 
 OBSERVATIONS = ("keyposes", "frames", "mixed")
@@ -297,7 +296,6 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self._file(fi)
         small, data = self._small[fi], self._datasets[fi]
         robot = small["robot_obs"]
-        pos, eul, opn = robot[:, :3], robot[:, 3:6], robot[:, 14] > 0
         kept = self._memory.get((fi, s))
         if kept is not None:  # copies: a caller changing a sample in place must not change the cache
             rgb, pts, features = (None if kept[0] is None else kept[0].clone(), kept[1].clone(),
@@ -316,7 +314,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source)
         sample = {
             "pcd": pts,
-            "curr_gripper": torch.from_numpy(np.concatenate([pos[s], euler_to_6d(eul[s]), [float(opn[s])]])).float()[None],
+            "curr_gripper": torch.from_numpy(gripper_state(robot[s]))[None],
             "trajectory": torch.from_numpy(np.asarray(tg["trajectory"], dtype=np.float32)),
             "trajectory_open": torch.from_numpy(np.asarray(tg["open"], dtype=np.float32))[:, None],
             "trajectory_abs_xyz": torch.from_numpy(np.asarray(tg["abs_xyz"], dtype=np.float32)),

@@ -15,10 +15,23 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
-from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_6d, wrap_angle
+from el3dd_core.geometry.rotations import euler_to_6d, euler_to_matrix, matrix_to_6d, wrap_angle
 
 
 KEYPOSE_STARTS = ("3dda", "gap")
+
+
+FINGER_WIDTH_MAX = 0.08  # the Franka hand's full opening (m): robot_obs[6] is in [0, 0.08]
+
+
+def gripper_state(robot_obs: np.ndarray) -> np.ndarray:
+    """(15,) CALVIN robot_obs -> (11,) float32: the TCP's world xyz, its 6D rotation, the open state
+    (1 when the commanded gripper action ``robot_obs[14]`` is open) and the finger width over
+    ``FINGER_WIDTH_MAX``. Policies read the first 10 (``proprio`` "pose") or all 11 ("pose-width");
+    one function so that training samples and closed-loop observations cannot drift apart."""
+    robot_obs = np.asarray(robot_obs, dtype=np.float64)
+    return np.concatenate([robot_obs[:3], euler_to_6d(robot_obs[3:6]), [float(robot_obs[14] > 0)],
+                           [robot_obs[6] / FINGER_WIDTH_MAX]]).astype(np.float32)
 
 
 def keyposes(tcp_pos: np.ndarray, gripper_open: np.ndarray, top_fraction: float = 0.2, min_gap: int = 5,

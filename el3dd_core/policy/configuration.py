@@ -16,6 +16,7 @@ from el3dd_core.diffusion.scheduler import SchedulerConfig
 CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
 BACKBONES = ("clip_rn50", "lseg", "cnn", "patch")
 FPS_UPDATES = ("per-step", "per-observation")
+PROPRIOS = ("position", "pose", "pose-width")
 
 
 @dataclass
@@ -56,7 +57,11 @@ class PolicyConfig:
         is invariant to translating the scene, and rotation and open state must be read from the
         images) or "pose" (also its world pose and open state, 10 values, embedded and added to the
         conditioning signal: on a fixed desk a small from-scratch model learns where the drawer,
-        slider and switches are from these far faster than from pixels; not translation invariant).
+        slider and switches are from these far faster than from pixels; not translation invariant)
+        or "pose-width" (the pose and the fingers' opening width, ``robot_obs[6]`` over 0.08 m, the
+        Franka hand's full opening: 11 values). Why the width: a closed gripper with nothing between
+        its fingers (about 1 mm) and one holding a handle or a block edge (30-40 mm) are the same
+        "closed" to the open state, so a missed grasp must otherwise be read from the images.
     latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2`` with
         sample prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
         over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,
@@ -174,8 +179,8 @@ class PolicyConfig:
             raise ValueError(f"value_position must be 'none' or 'relative', got {self.value_position!r}")
         if self.fps_update not in FPS_UPDATES:
             raise ValueError(f"fps_update must be one of {', '.join(map(repr, FPS_UPDATES))}, got {self.fps_update!r}")
-        if self.proprio not in ("position", "pose"):
-            raise ValueError(f"proprio must be 'position' or 'pose', got {self.proprio!r}")
+        if self.proprio not in PROPRIOS:
+            raise ValueError(f"proprio must be one of {', '.join(PROPRIOS)}, got {self.proprio!r}")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:
             raise ValueError("inference_steps must be in 1..num_train_timesteps")
         if self.diffusion == "latent" and not 1 <= self.inference_steps <= self.latent_scheduler.num_train_timesteps:

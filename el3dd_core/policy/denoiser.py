@@ -8,6 +8,8 @@ import torch
 from torch import nn
 
 from el3dd_core.policy.configuration import PolicyConfig
+
+GRIPPER_STATE_SIZES = {"pose": 10, "pose-width": 11}  # values of the gripper state each proprio reads
 from el3dd_core.policy.layers import Block, RotaryPositionEncoding3D, farthest_point_sampling, sinusoidal_embedding
 
 
@@ -24,8 +26,8 @@ class TrajectoryDenoiser(nn.Module):
         self.proprio_query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.proprio_layers = nn.ModuleList(Block(d, h, conditioned=False, value_position=vp) for _ in range(cfg.num_proprio_layers))
         self.proprio_mlp = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, d))
-        if cfg.proprio == "pose":  # the gripper's world xyz, 6D rotation and open state (10 values)
-            self.state_mlp = nn.Sequential(nn.Linear(10, d), nn.ReLU(), nn.Linear(d, d))
+        if cfg.proprio != "position":  # world xyz, 6D rotation, open state (10 values) [, finger width]
+            self.state_mlp = nn.Sequential(nn.Linear(GRIPPER_STATE_SIZES[cfg.proprio], d), nn.ReLU(), nn.Linear(d, d))
         self.lang_cross = Block(d, h)
         self.scene_cross = nn.ModuleList(Block(d, h, value_position=vp) for _ in range(cfg.num_scene_cross_layers))
         self.self_attn = nn.ModuleList(Block(d, h, value_position=vp) for _ in range(cfg.num_self_attn_layers))
@@ -43,7 +45,8 @@ class TrajectoryDenoiser(nn.Module):
         self.rotary = RotaryPositionEncoding3D(d, cfg.rotary_scale)
 
     def prepare(self, scene, scene_pos, gripper_pos, lang=None, gripper_state=None, lang_mask=None):
-        """``gripper_state`` (B, 10): world xyz, 6D rotation, open state; used when ``proprio`` is "pose".
+        """``gripper_state`` (B, >= 10): world xyz, 6D rotation, open state, finger width
+        (``geometry.trajectory.gripper_state``); the first 10 read when ``proprio`` is "pose", 11 with "pose-width".
 
         Everything that does not change across denoising steps: computed once per prediction,
         including the keys/values of the constant contexts (scene tokens, language tokens, and with
@@ -55,9 +58,12 @@ class TrajectoryDenoiser(nn.Module):
         for layer in self.proprio_layers:
             q = layer(q, context=scene, x_rot=g_rot, c_rot=scene_rot, x_pos=gripper_pos[:, None], c_pos=scene_pos)
         proprio = self.proprio_mlp(q[:, 0])
-        if self.cfg.proprio == "pose":
-            if gripper_state is None:
-                raise ValueError("this policy's proprio is 'pose': it needs the gripper's world pose and open state")
+        if self.cfg.proprio != "position":
+            size = GRIPPER_STATE_SIZES[self.cfg.proprio]
+            if gripper_state is None or gripper_state.shape[-1] < size:
+                raise ValueError(f"this policy's proprio is {self.cfg.proprio!r}: it needs {size} gripper-state values "
+                                 "(world pose and open state, then the finger width)")
+            gripper_state = gripper_state[..., :size]
             proprio = proprio + self.state_mlp(gripper_state)
         n_fps = math.ceil(scene.shape[1] / self.cfg.fps_factor)
         idx = farthest_point_sampling(scene, n_fps)

@@ -18,7 +18,8 @@ import torch.nn.functional as F
 
 from el3dd_core.data.dataset import lift_depth
 from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.geometry.rotations import euler_to_6d, euler_to_matrix, matrix_to_euler, matrix_to_quat, sixd_to_matrix
+from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, sixd_to_matrix
+from el3dd_core.geometry.trajectory import gripper_state
 from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
 from el3dd_core.sim import cameras as C
 
@@ -113,9 +114,9 @@ class Policy:
         step, noise first) and ``fps_xyz`` (world positions of the scene tokens FPS kept)."""
         robot_obs = np.asarray(observation["robot_obs"], dtype=np.float64)
         rgb, pcd = self._camera_inputs(observation)
-        grip = np.concatenate([robot_obs[:3], euler_to_6d(robot_obs[3:6]), [float(robot_obs[14] > 0)]])
+        grip = gripper_state(robot_obs)
         text, mask, sbert = self._text(instruction)
-        inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip).float()[None, None], text, mask, rgb, sbert=sbert)
+        inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip)[None, None], text, mask, rgb, sbert=sbert)
         raw = {} if trace is not None else None
         out = self.model.sample(inputs, generator, steps, raw, candidates, sampler)
         if trace is not None:

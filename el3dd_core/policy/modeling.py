@@ -76,7 +76,7 @@ class DiffuserActor(nn.Module):
             text_mask = None if text_mask is None else text_mask[:, : self.cfg.text_tokens].bool()
         return {"rgb": rgb, "features": features, "pcd": npcd, "text": text, "text_mask": text_mask, "sbert": sbert,
                 "gripper_pos": self.normalize_pos(torch.zeros_like(grip)),  # the gripper is the origin
-                "gripper_state": curr_gripper[:, 0, :10]}  # world xyz, 6D rotation, open state
+                "gripper_state": curr_gripper[:, 0]}  # world xyz, 6D rotation, open state[, finger width]
 
     def encode(self, inputs: dict) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
         scene, pos, lang, mask = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"],
