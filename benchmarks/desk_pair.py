@@ -7,11 +7,18 @@ sharper than comparing two success rates. What it does not see is the variance b
 one recipe (docs/benchmarks.md, session 25): that needs two hours with different `--train-seed`s.
 
     python benchmarks/desk_pair.py runs/a/eval-el3dd-p0.012 runs/b/eval-el3dd-p0.012 --out pair.json
+    python benchmarks/desk_pair.py benchmarks/results/desk_quality_session24_fps_update.json runs/b/eval-el3dd-p0.012
+
+Either side may also be a `desk_quality.py` report (JSON) instead of a folder: its EL3DD policy's
+`chain_successes`, so that an hour whose evaluation folder is gone still pairs with a new one. The
+benchmark evaluates with `el3dd evaluate`'s defaults (seed 0, 360 steps per subtask, the desk), which is
+what a report stands for; it has no subtask records, so its per-task counts are empty.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from math import comb
 from pathlib import Path
 
@@ -21,6 +28,22 @@ from report import emit
 # What must match for two evaluations to have run the same chains from the same states.
 SAME_CHAINS = ("env", "chains", "seed", "step_budget", "calvin_config")
 SLOW_STEPS = 120  # a success after this many env steps is counted apart: the policy retried
+
+
+# What `desk_quality.py`'s evaluations ran: `el3dd evaluate`'s defaults on the desk.
+REPORT_EVALUATION = {"env": "desk", "seed": 0, "step_budget": 360, "calvin_config": None}
+
+
+def read_report(path: Path, policy: str = "el3dd") -> tuple[dict, dict[int, dict]]:
+    """A `desk_quality.py` report as ``read_evaluation``'s (config, {chain index: record}), records
+    without subtasks."""
+    try:
+        report = json.loads(Path(path).read_text())
+        successes = report["policies"][policy]["chain_successes"]
+        config = {**REPORT_EVALUATION, "chains": int(report["chains"]), "policy": f"{path}:{policy}"}
+        return config, {i: {"index": i, "success": int(n), "subtasks": []} for i, n in enumerate(successes)}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ResultsError(f"{path}: not a desk_quality report with {policy}'s chain_successes ({e})") from None
 
 
 def exact_mcnemar(only_a: int, only_b: int) -> float:
@@ -61,12 +84,12 @@ def pair(a: tuple[dict, dict[int, dict]], b: tuple[dict, dict[int, dict]]) -> di
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("a", type=Path, help="An `el3dd evaluate` output folder.")
+    ap.add_argument("a", type=Path, help="An `el3dd evaluate` output folder, or a desk_quality.py report (JSON).")
     ap.add_argument("b", type=Path, help="Another, of the same chains.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     try:
-        a, b = read_evaluation(args.a), read_evaluation(args.b)
+        a, b = (read_report(p) if p.is_file() else read_evaluation(p) for p in (args.a, args.b))
     except (ResultsError, KeyError, TypeError) as e:  # ResultsError names its file; the others a bad record
         raise SystemExit(str(e) if isinstance(e, ResultsError) else f"unreadable chain record ({e})") from None
     try:

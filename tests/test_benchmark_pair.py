@@ -75,3 +75,19 @@ def test_a_folder_that_is_not_an_evaluation_is_one_line(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["both"] == 1
+
+
+def test_a_desk_quality_report_pairs_with_an_evaluation_of_its_chains(bench, tmp_path):
+    """A report's chain_successes stand for an evaluation with `el3dd evaluate`'s defaults."""
+    report = tmp_path / "desk_quality.json"
+    report.write_text(json.dumps({"chains": 4, "policies": {"el3dd": {"chain_successes": [2, 0, 1, 0]}}}))
+    b = _evaluation(tmp_path / "b", {0: 0, 1: 1, 2: 3, 3: 0})
+    r = bench.pair(bench.read_report(report), bench.read_evaluation(b))
+    assert (r["chains"], r["first_only_A"], r["first_only_B"], r["both"]) == (4, 1, 1, 1)
+    assert r["A"]["success"][0] == 0.5 and r["A"]["avg_len"] == 0.75 and r["A"]["tasks"] == {}
+    other = _evaluation(tmp_path / "c", {0: 1}, step_budget=1140)
+    with pytest.raises(ValueError, match="step_budget differ"):
+        bench.pair(bench.read_report(report), bench.read_evaluation(other))
+    report.write_text(json.dumps({"chains": 4, "policies": {}}))
+    with pytest.raises(bench.ResultsError, match="not a desk_quality report with el3dd's chain_successes"):
+        bench.read_report(report)
