@@ -8,9 +8,9 @@ import torch
 from torch import nn
 
 from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.policy.layers import Block, RotaryPositionEncoding3D, farthest_point_sampling, sinusoidal_embedding
 
 GRIPPER_STATE_SIZES = {"pose": 10, "pose-width": 11}  # values of the gripper state each proprio reads
-from el3dd_core.policy.layers import Block, RotaryPositionEncoding3D, farthest_point_sampling, sinusoidal_embedding
 
 
 class TrajectoryDenoiser(nn.Module):
