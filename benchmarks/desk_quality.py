@@ -62,6 +62,8 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
             + (["--value-position", args.value_position] if args.value_position else [])
             + (["--fps-update", args.fps_update] if args.fps_update else [])
             + (["--proprio", args.proprio] if args.proprio else [])
+            + (["--token-stride", str(args.token_stride)] if args.token_stride else [])
+            + (["--fps-factor", str(args.fps_factor)] if args.fps_factor else [])
             + extra + resume)
 
 
@@ -107,6 +109,10 @@ def main() -> None:
                     help="Both policies' fps_update (train-ldm --fps-update; default: the desk-cpu preset's).")
     ap.add_argument("--proprio", default=None, choices=PROPRIOS,
                     help="Both policies' gripper input (train-ldm --proprio; default: the desk-cpu preset's).")
+    ap.add_argument("--token-stride", type=int, default=None, choices=(4, 8),
+                    help="Both policies' pixels per scene token (train-ldm --token-stride; default: the desk-cpu preset's).")
+    ap.add_argument("--fps-factor", type=int, default=None,
+                    help="Both policies' farthest-point-sampling factor (train-ldm --fps-factor; default: the desk-cpu preset's).")
     ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
                     help="The trajectories the VAE is trained on when --work has none yet (default: --observations; "
                          "sessions 5-14 trained it on keyposes).")
@@ -119,6 +125,9 @@ def main() -> None:
     ap.add_argument("--training", default="together", choices=("together", "in-turn"),
                     help="together: both policies at once, one thread each; in-turn: each alone on two threads, "
                          "one after the other (twice the wall-clock time, each policy the whole machine).")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="Threads of each training run (default: 1 with --training together, 2 in turn); 1 lets two "
+                         "benchmarks with different --work train side by side on a 2-core machine.")
     ap.add_argument("--policies", default="el3dd,baseline",
                     help="Comma-separated policies to train and evaluate (el3dd, baseline).")
     ap.add_argument("--bounds", default="run", choices=("run", "skip"),
@@ -129,9 +138,11 @@ def main() -> None:
     names = [n.strip() for n in args.policies.split(",") if n.strip()]
     if not names or any(n not in ("el3dd", "baseline") for n in names) or len(set(names)) != len(names):
         ap.error(f"--policies {args.policies!r}: give el3dd and/or baseline, each once")
+    if args.threads is not None and args.threads < 1:
+        ap.error(f"--threads {args.threads}: give 1 or more")
     el3dd = [sys.executable, "-m", "el3dd_cli.main"]
     w = args.work
-    threads = 1 if args.training == "together" else 2
+    threads = args.threads or (1 if args.training == "together" else 2)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     t0 = time.time()
     if not (w / "vae" / "final" / "metrics.json").exists():
@@ -170,6 +181,8 @@ def main() -> None:
               "value_position": args.value_position or preset("desk-cpu").value_position,
               "fps_update": args.fps_update or preset("desk-cpu").fps_update,
               "proprio": args.proprio or preset("desk-cpu").proprio,
+              "token_stride": args.token_stride or preset("desk-cpu").token_stride,
+              "fps_factor": args.fps_factor or preset("desk-cpu").fps_factor,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "bound_chains": bounds if refs else None,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}

@@ -16,6 +16,8 @@ A variant with K noise draws is reported under ``"patch"`` (K = 1) or ``"patch/d
 also times each variant through ``torch.compile`` (``train-ldm --compile compiled``), reported with
 ``"/compiled"`` appended; its compile happens in the untimed first round. ``--fps-updates
 per-step,per-observation`` times both ``fps_update`` settings (``"/fps=per-observation"`` appended).
+``--token-strides 8,4`` and ``--fps-factors 4,16`` time scene tokens of 8 or 4 pixels and the share of them
+that farthest point sampling keeps (``"/stride=4"``, ``"/fps_factor=16"`` appended where not the preset's).
 
     python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8 --backbones patch --noise-draws 4 \
         --threads 2 --compile eager,compiled --out benchmarks/results/desk_train_step_compile.json
@@ -57,6 +59,8 @@ def main() -> None:
     ap.add_argument("--noise-draws", default="1", help="Comma list of noise draws per observation.")
     ap.add_argument("--compile", default="eager", help="Comma list of eager, compiled.")
     ap.add_argument("--fps-updates", default="per-step", help="Comma list of per-step, per-observation (fps_update).")
+    ap.add_argument("--token-strides", default=None, help="Comma list of 4, 8 (token_stride; default: the preset's).")
+    ap.add_argument("--fps-factors", default=None, help="Comma list of fps_factor values (default: the preset's).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -76,14 +80,23 @@ def main() -> None:
     updates = args.fps_updates.split(",")
     if any(u not in FPS_UPDATES for u in updates):
         raise SystemExit(f"--fps-updates {args.fps_updates!r}: give any of {', '.join(FPS_UPDATES)}")
+    base = preset("desk-cpu")
+    try:
+        strides = [int(x) for x in args.token_strides.split(",")] if args.token_strides else [base.token_stride]
+        factors = [int(x) for x in args.fps_factors.split(",")] if args.fps_factors else [base.fps_factor]
+    except ValueError:
+        raise SystemExit(f"--token-strides {args.token_strides!r} / --fps-factors {args.fps_factors!r}: give integers")
     variants = {(name if k == 1 else f"{name}/draws={k}") + ("/compiled" if m == "compiled" else "")
-                + ("" if u == "per-step" else f"/fps={u}"): (name, k, m, u)
-                for name in args.backbones.split(",") for k in draws for m in modes for u in updates}
+                + ("" if u == "per-step" else f"/fps={u}") + ("" if s == base.token_stride else f"/stride={s}")
+                + ("" if f == base.fps_factor else f"/fps_factor={f}"): (name, k, m, u, s, f)
+                for name in args.backbones.split(",") for k in draws for m in modes for u in updates
+                for s in strides for f in factors}
     backbones = list(variants)
     models, opts, nets = {}, {}, {}
     for name in backbones:  # the same batches time every variant, interleaved: a fair same-run comparison
         cfg = preset("desk-cpu")
         cfg.backbone, cfg.fps_update = variants[name][0], variants[name][3]
+        cfg.token_stride, cfg.fps_factor = variants[name][4], variants[name][5]
         cfg.text_dim = cfg.sbert_dim = int(disk[0][key].shape[-1])
         cfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
         cfg.diffusion, cfg.vae = "latent", VAEConfig(num_poses=cfg.num_poses).to_dict()
@@ -96,7 +109,7 @@ def main() -> None:
         disk._file(fi)
     g = torch.Generator().manual_seed(0)
     report = {"benchmark": "desk_train_step", "data": str(args.data), "threads": args.threads, "compile": modes,
-              "fps_updates": updates,
+              "fps_updates": updates, "token_strides": strides, "fps_factors": factors,
               "preset": "desk-cpu", "diffusion": "latent + sbert", "samples": len(disk), "backbones": {}}
     for b in (int(x) for x in args.batches.split(",")):
         load_disk, load_ram, step = [], [], {name: [] for name in backbones}
