@@ -8,6 +8,9 @@ the machine (`--training together`); `--training in-turn` trains each alone on b
 one after the other, which buys each about 1.7x the steps of the same hour. Then each is evaluated with
 two workers. `--policies el3dd` trains and evaluates only that one (`--bounds skip`: without the bounds); a later call
 with the same `--work` adds the other, since finished runs and evaluations are reused.
+`--threads 1` with `--training in-turn` lets two such benchmarks (each its own `--work`, e.g. two
+variants of EL3DD) train side by side on a 2-core machine; mind the memory: each trainer holds about
+3.5-5 GB beside its `--memory-cache-gb`.
 
     python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
 """
