@@ -85,7 +85,10 @@ def main() -> None:
         strides = [int(x) for x in args.token_strides.split(",")] if args.token_strides else [base.token_stride]
         factors = [int(x) for x in args.fps_factors.split(",")] if args.fps_factors else [base.fps_factor]
     except ValueError:
-        raise SystemExit(f"--token-strides {args.token_strides!r} / --fps-factors {args.fps_factors!r}: give integers")
+        raise SystemExit(f"--token-strides {args.token_strides!r} / --fps-factors {args.fps_factors!r}: give integers") from None
+    if any(s not in (4, 8) for s in strides) or any(f < 1 for f in factors):
+        raise SystemExit(f"--token-strides {args.token_strides!r} / --fps-factors {args.fps_factors!r}: "
+                         "strides are 4 or 8, factors 1 or more")
     variants = {(name if k == 1 else f"{name}/draws={k}") + ("/compiled" if m == "compiled" else "")
                 + ("" if u == "per-step" else f"/fps={u}") + ("" if s == base.token_stride else f"/stride={s}")
                 + ("" if f == base.fps_factor else f"/fps_factor={f}"): (name, k, m, u, s, f)
