@@ -8,9 +8,11 @@ the machine (`--training together`); `--training in-turn` trains each alone on b
 one after the other, which buys each about 1.7x the steps of the same hour. Then each is evaluated with
 two workers. `--policies el3dd` trains and evaluates only that one (`--bounds skip`: without the bounds); a later call
 with the same `--work` adds the other, since finished runs and evaluations are reused.
-`--threads 1` with `--training in-turn` lets two such benchmarks (each its own `--work`, e.g. two
-variants of EL3DD) train side by side on a 2-core machine; mind the memory: each trainer holds about
-3.5-5 GB beside its `--memory-cache-gb`.
+`--processes 2` trains each policy data parallel under torchrun (gloo): `--threads` threads per process,
+`--batch-size` the global batch, so on 2 cores two processes of one thread each. `--threads 1` with
+`--training in-turn` lets two such benchmarks (each its own `--work`, e.g. two variants of EL3DD) train
+side by side on a 2-core machine; mind the memory: each trainer process holds about 3.5-5 GB beside its
+`--memory-cache-gb`.
 
     python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
 """
@@ -46,6 +48,14 @@ def chain_successes(folder: Path) -> list[int]:
 
     done = {rec["index"]: rec["success"] for f in sorted(folder.glob("chains-*.jsonl")) for rec in read_chains(f)}
     return [done[i] for i in sorted(done)]
+
+
+def launcher(processes: int) -> list[str]:
+    """The el3dd command line, under torchrun (one machine, a free port) for more than one process."""
+    if processes == 1:
+        return [sys.executable, "-m", "el3dd_cli.main"]
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}",
+            "-m", "el3dd_cli.main"]
 
 
 def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list[str]:
@@ -94,7 +104,7 @@ def main() -> None:
     ap.add_argument("--observations", default="keyposes", choices=("keyposes", "frames", "mixed"),
                     help="Training samples of both policies (train-ldm --observations).")
     ap.add_argument("--memory-cache-gb", type=float, default=0.0,
-                    help="RAM per policy for its read training samples (train-ldm --memory-cache-gb; speed only).")
+                    help="RAM per training process for its read training samples (train-ldm --memory-cache-gb; speed only).")
     ap.add_argument("--candidates", type=int, default=1,
                     help="Plans sampled per planning step, the medoid executed (el3dd evaluate --candidates); the "
                          "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
@@ -131,6 +141,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None,
                     help="Threads of each training run (default: 1 with --training together, 2 in turn); 1 lets two "
                          "benchmarks with different --work train side by side on a 2-core machine.")
+    ap.add_argument("--processes", type=int, default=1,
+                    help="Training processes of each policy (torchrun data parallel, gloo; --batch-size is the global batch).")
     ap.add_argument("--policies", default="el3dd,baseline",
                     help="Comma-separated policies to train and evaluate (el3dd, baseline).")
     ap.add_argument("--bounds", default="run", choices=("run", "skip"),
@@ -143,7 +155,10 @@ def main() -> None:
         ap.error(f"--policies {args.policies!r}: give el3dd and/or baseline, each once")
     if args.threads is not None and args.threads < 1:
         ap.error(f"--threads {args.threads}: give 1 or more")
-    el3dd = [sys.executable, "-m", "el3dd_cli.main"]
+    if args.processes < 1 or args.batch_size % args.processes:
+        ap.error(f"--processes {args.processes}: give 1 or more that divide --batch-size {args.batch_size}")
+    el3dd = launcher(1)
+    trainer = launcher(args.processes)
     w = args.work
     threads = args.threads or (1 if args.training == "together" else 2)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
@@ -151,7 +166,7 @@ def main() -> None:
     if not (w / "vae" / "final" / "metrics.json").exists():
         vae_obs = args.vae_observations or args.observations
         _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", vae_obs]], dict(os.environ))
-    train = [train_command(args, name, el3dd) for name in ("el3dd", "baseline")
+    train = [train_command(args, name, trainer) for name in ("el3dd", "baseline")
              if name in names and not (w / name / "final" / "model.safetensors").exists()]
     if args.training == "together":
         _run_all(train, env)
@@ -175,7 +190,7 @@ def main() -> None:
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
-              "training": args.training, "threads_each": threads, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
+              "training": args.training, "threads_each": threads, "processes_each": args.processes, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "train_seed": args.train_seed,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "instructions": args.instructions, "noise_draws": args.noise_draws, "compile": args.compile,

@@ -63,3 +63,15 @@ def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, mo
     args.token_stride = args.fps_factor = None  # unset: the preset's, so no flag
     assert "--token-stride" not in bench.train_command(args, "el3dd", ["el3dd"])
     assert "--fps-factor" not in bench.train_command(args, "el3dd", ["el3dd"])
+
+
+def test_processes_train_under_torchrun_and_must_divide_the_batch(tmp_path, monkeypatch):
+    bench = _bench(monkeypatch)
+    assert bench.launcher(1) == [sys.executable, "-m", "el3dd_cli.main"]
+    two = bench.launcher(2)
+    assert two[:3] == [sys.executable, "-m", "torch.distributed.run"] and "--nproc_per_node=2" in two
+    assert two[-2:] == ["-m", "el3dd_cli.main"]
+    work = tmp_path / "work"
+    r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(tmp_path / "none"), "--work", str(work),
+                        "--processes", "3", "--batch-size", "8"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--processes 3" in r.stderr and not work.exists()

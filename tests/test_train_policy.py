@@ -72,19 +72,24 @@ _DDP = r"""
 import sys, torch
 from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.training.train_policy import TrainConfig, train
-cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5)
+cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5, compile=sys.argv[3])
 train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
 """ % TINY
 
 
-def test_ddp_two_processes_equal_one(h5data, tmp_path):
+@pytest.mark.parametrize("compile_mode", ["eager", pytest.param("compiled", marks=pytest.mark.slow)])
+def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
+    """Two gloo processes learn the weights of one eager process with the same global batch. Compiled, the
+    step is one graph with the gradients' all-reduce after it (dynamo's DDP graph splitting off): with the
+    splitting, a compiled step of two processes cost twice a single process's on the desk (session 30)."""
     script = tmp_path / "ddp.py"
     script.write_text(_DDP)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, str(script), str(h5data), str(tmp_path / "one")], env=env, capture_output=True, text=True)
+    r = subprocess.run([sys.executable, str(script), str(h5data), str(tmp_path / "one"), "eager"], env=env,
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
-                        str(script), str(h5data), str(tmp_path / "two")], env=env, capture_output=True, text=True)
+                        str(script), str(h5data), str(tmp_path / "two"), compile_mode], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     a = load_file(str(tmp_path / "one" / "final" / "model.safetensors"))
     b = load_file(str(tmp_path / "two" / "final" / "model.safetensors"))

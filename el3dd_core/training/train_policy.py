@@ -327,6 +327,11 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model)
     if cfg.compile == "compiled":  # validation and the saved policy use ``model`` itself, uncompiled
+        if world > 1:  # one graph, the all-reduce after it: dynamo's per-bucket graph splitting made a
+            # compiled step of two CPU processes cost twice one process's (docs/benchmarks.md, session 30)
+            from torch._dynamo import config as dynamo_config
+
+            dynamo_config.optimize_ddp = False
         net = torch.compile(net, dynamic=False)
     per_rank = cfg.batch_size // world
 
