@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from el3dd_core.diffusion.scheduler import SAMPLERS
-from el3dd_core.policy.configuration import FPS_UPDATES, PROPRIOS, preset
+from el3dd_core.policy.configuration import FPS_UPDATES, PATCH_INPUTS, PROPRIOS, preset
 from el3dd_core.training.train_policy import COMPILE_MODES
 from report import emit
 
@@ -77,6 +77,7 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
             + (["--proprio", args.proprio] if args.proprio else [])
             + (["--token-stride", str(args.token_stride)] if args.token_stride else [])
             + (["--fps-factor", str(args.fps_factor)] if args.fps_factor else [])
+            + (["--patch-inputs", args.patch_inputs] if args.patch_inputs else [])
             + extra + resume)
 
 
@@ -124,6 +125,8 @@ def main() -> None:
                     help="Both policies' gripper input (train-ldm --proprio; default: the desk-cpu preset's).")
     ap.add_argument("--token-stride", type=int, default=None, choices=(4, 8),
                     help="Both policies' pixels per scene token (train-ldm --token-stride; default: the desk-cpu preset's).")
+    ap.add_argument("--patch-inputs", default=None, choices=PATCH_INPUTS,
+                    help="Both policies' patch_inputs (train-ldm --patch-inputs; default: the desk-cpu preset's).")
     ap.add_argument("--fps-factor", type=int, default=None,
                     help="Both policies' farthest-point-sampling factor (train-ldm --fps-factor; default: the desk-cpu preset's).")
     ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
@@ -201,6 +204,7 @@ def main() -> None:
               "proprio": args.proprio or preset("desk-cpu").proprio,
               "token_stride": args.token_stride or preset("desk-cpu").token_stride,
               "fps_factor": args.fps_factor or preset("desk-cpu").fps_factor,
+              "patch_inputs": args.patch_inputs or preset("desk-cpu").patch_inputs,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "bound_chains": bounds if refs else None,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}

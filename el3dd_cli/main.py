@@ -193,6 +193,9 @@ def train_ldm(
                                       "trunk + FPN); lseg comes with --components lseg; default: the preset's."),
     token_stride: int = typer.Option(None, "--token-stride",
                                      help="Pixels per scene token: 8 (3DDA) or 4 (cnn and patch backbones only); default: the preset's."),
+    patch_inputs: str = typer.Option(None, "--patch-inputs",
+                                     help="What the patch backbone embeds per token: rgb (its pixels) or rgb-xyz (also each "
+                                          "pixel's world point relative to the token's); default: the preset's."),
     fps_factor: int = typer.Option(None, "--fps-factor",
                                    help="Farthest point sampling keeps ceil(tokens / this); default: the preset's."),
     rotary_scale: float = typer.Option(None, "--rotary-scale",
@@ -244,6 +247,8 @@ def train_ldm(
             pcfg.backbone = backbone
         if token_stride is not None:
             pcfg.token_stride = token_stride
+        if patch_inputs is not None:
+            pcfg.patch_inputs = patch_inputs
         if fps_factor is not None:
             pcfg.fps_factor = fps_factor
         if rotary_scale is not None:

@@ -46,7 +46,8 @@ def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, mo
                               batch_size=8, memory_cache_gb=0.0, lr_schedule="constant", warmup_steps=0,
                               observations="mixed", instructions="paraphrases", noise_draws=8, compile="eager",
                               train_seed=3, backbone=None, value_position=None, fps_update="per-observation",
-                              proprio="pose-width", token_stride=4, fps_factor=16)
+                              proprio="pose-width", token_stride=4, fps_factor=16,
+                              patch_inputs="rgb-xyz")
     el3dd = bench.train_command(args, "el3dd", ["el3dd"])
     base = bench.train_command(args, "baseline", ["el3dd"])
     for cmd in (el3dd, base):
@@ -54,15 +55,17 @@ def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, mo
         assert cmd[cmd.index("--fps-update") + 1] == "per-observation"
         assert cmd[cmd.index("--proprio") + 1] == "pose-width"
         assert cmd[cmd.index("--token-stride") + 1] == "4" and cmd[cmd.index("--fps-factor") + 1] == "16"
+        assert cmd[cmd.index("--patch-inputs") + 1] == "rgb-xyz"
         assert "--resume" not in cmd
     assert el3dd[el3dd.index("--vae") + 1] == str(tmp_path / "vae") and "--vae" not in base
     (tmp_path / "el3dd").mkdir()
     (tmp_path / "el3dd" / "train_config.json").write_text("{}")
     assert bench.train_command(args, "el3dd", ["el3dd"])[-1] == "--resume"
     assert "--resume" not in bench.train_command(args, "baseline", ["el3dd"])
-    args.token_stride = args.fps_factor = None  # unset: the preset's, so no flag
+    args.token_stride = args.fps_factor = args.patch_inputs = None  # unset: the preset's, so no flag
     assert "--token-stride" not in bench.train_command(args, "el3dd", ["el3dd"])
     assert "--fps-factor" not in bench.train_command(args, "el3dd", ["el3dd"])
+    assert "--patch-inputs" not in bench.train_command(args, "el3dd", ["el3dd"])
 
 
 def test_processes_train_under_torchrun_and_must_divide_the_batch(tmp_path, monkeypatch):

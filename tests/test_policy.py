@@ -2,6 +2,7 @@ import json
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from el3dd_core.policy.configuration import PolicyConfig, preset
 from el3dd_core.policy.layers import farthest_point_sampling
@@ -243,6 +244,67 @@ def test_patch_backbone_round_trips_through_a_checkpoint(tmp_path):
     a, b = _predict(m, _batch()), _predict(back, _batch())
     for k in a:
         torch.testing.assert_close(a[k], b[k])
+
+
+def test_patch_xyz_embeds_each_pixels_world_offset_from_its_token_in_2cm_units_clipped():
+    """patch_inputs "rgb-xyz": the stem's linear map reads the patch's pixels, then each pixel's point
+    minus the token's point (the bilinear centre), in metres / 0.02, clipped to +-4, channel-major
+    as the pixels."""
+    from el3dd_core.policy.scene_encoder import PatchEmbedding
+
+    emb = PatchEmbedding(8, 2, metres_per_unit=(0.5, 0.25, 1.0))
+    seen = []
+    real = emb.proj.forward
+
+    def capture(x):
+        seen.append(x)
+        return real(x)
+
+    emb.proj.forward = capture
+    rgb = torch.rand(1, 3, 4, 4)
+    pcd = torch.zeros(1, 3, 4, 4)
+    pcd[0, 0, 0, 1] = 0.02  # x of pixel (0, 1), in token (0, 0): 1 cm at 0.5 m per unit
+    pcd[0, 2, 3, 3] = 1.0  # z of pixel (3, 3), in token (1, 1): 1 m at 1 m per unit
+    pos = F.interpolate(pcd, size=(2, 2), mode="bilinear", align_corners=False)
+    emb(rgb, pcd, pos)
+    x = seen[0][0]  # (h, w, 3 s^2 pixels + 3 s^2 offsets)
+    assert x.shape == (2, 2, 24)
+    torch.testing.assert_close(x[..., :12], F.pixel_unshuffle(rgb * 2 - 1, 2)[0].permute(1, 2, 0))
+    off = x[..., 12:].reshape(2, 2, 3, 2, 2)  # (h, w, xyz, dy, dx)
+    # the token's point is the mean, 0.005 units: (0.02 - 0.005) * 0.5 m / 0.02 m = 0.375, the others -0.125
+    torch.testing.assert_close(off[0, 0, 0], torch.tensor([[-0.125, 0.375], [-0.125, -0.125]]))
+    assert off[1, 1, 2, 1, 1] == 4.0  # (1 - 0.25) m / 0.02 m = 37.5 units, clipped
+    assert off[1, 1, 2, 0, 0] == -4.0  # (0 - 0.25) m / 0.02 m = -12.5 units, clipped
+    assert off[0, 1].abs().max() == 0 and off[1, 0].abs().max() == 0  # flat patches
+    with pytest.raises(ValueError, match="embeds the point cloud"):
+        emb(rgb)
+
+
+def test_patch_xyz_features_follow_the_geometry_inside_each_patch_and_round_trip(tmp_path):
+    """A pixel's point moved 3 cm changes its own token's features only, and only with "rgb-xyz";
+    the policy stays translation invariant and round-trips; "rgb-xyz" is refused off the patch stem."""
+    cfg = _tiny(backbone="patch", patch_inputs="rgb-xyz")
+    m = _assert_translation_invariant_and_round_trips(cfg, tmp_path / "xyz")
+    assert DiffuserActor.from_pretrained(tmp_path / "xyz").cfg.patch_inputs == "rgb-xyz"
+    plain = DiffuserActor(_tiny(backbone="patch")).eval()
+    inp = m.prepare_inputs(*(_batch()[k] for k in ("pcd", "curr_gripper", "text", "text_mask", "rgb")))
+    rgb = inp["rgb"].flatten(0, 1)
+    ramp = torch.linspace(-0.3, 0.3, 32)  # a smooth table (normalised units), so that no offset is clipped
+    pcd = torch.stack([ramp[None].expand(32, 32), ramp[:, None].expand(32, 32), torch.zeros(32, 32)])[None].repeat(4, 1, 1, 1)
+    moved = pcd.clone()
+    moved[0, 2, 9, 20] += 0.03 / ((0.184 + 0.216) / 2)  # 3 cm up: pixel (9, 20) is in token (1, 2) at stride 8
+
+    def features(model, points):
+        pos = F.interpolate(points, size=(4, 4), mode="bilinear", align_corners=False)
+        return model.encoder.image_features(rgb, None, points, pos).detach()
+
+    changed = (features(m, pcd) - features(m, moved)).abs().amax(dim=(0, 1)) > 1e-6  # (h, w)
+    assert changed[1, 2] and changed.sum() == 1
+    torch.testing.assert_close(features(plain, pcd), features(plain, moved))
+    with pytest.raises(ValueError, match="needs the 'patch' backbone"):
+        _tiny(backbone="cnn", patch_inputs="rgb-xyz")
+    with pytest.raises(ValueError, match="patch_inputs must be one of"):
+        _tiny(backbone="patch", patch_inputs="xyz")
 
 
 def test_rotary_scale_multiplies_the_frequencies_and_keeps_translation_invariance():

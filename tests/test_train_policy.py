@@ -115,6 +115,8 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
                                           (["--instructions", "any"], "instructions must be one of"),
                                           (["--noise-draws", "0"], "noise_draws must be"),
                                           (["--fps-factor", "0"], "fps_factor must be"),
+                                          (["--patch-inputs", "xyz"], "patch_inputs must be one of"),
+                                          (["--backbone", "cnn", "--patch-inputs", "rgb-xyz"], "needs the 'patch' backbone"),
                                           (["--fps-update", "once"], "fps_update must be one of")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],

@@ -17,6 +17,7 @@ CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
 BACKBONES = ("clip_rn50", "lseg", "cnn", "patch")
 FPS_UPDATES = ("per-step", "per-observation")
 PROPRIOS = ("position", "pose", "pose-width")
+PATCH_INPUTS = ("rgb", "rgb-xyz")
 
 
 @dataclass
@@ -38,6 +39,16 @@ class PolicyConfig:
         less than one stride-8 patch of the static camera (about 8 cm of table), so a from-scratch
         policy must read where the block sits inside the patch from the features; stride 4 gives 4x
         the tokens, each with a 4x smaller patch.
+    patch_inputs: what the "patch" backbone embeds per token: "rgb" (the patch's raw pixels) or
+        "rgb-xyz" (also each pixel's world point relative to the token's own point, in units of 2 cm,
+        clipped to +-8 cm: 6 s^2 values). Why: a token's xyz is one point, the patch centre's, and
+        with values that hold no position (``value_position`` "none") a policy can only learn where
+        a block sits inside a patch from the pixels. For the static camera a pixel offset maps to
+        the table the same way in every frame, but the gripper camera turns with the hand, so the
+        same pixel offset points another way on the table after a yaw; the world offsets say it
+        directly, and also carry the patch's 3D shape (a block's top against the table 5 cm below).
+        It costs one wider linear layer (about 0.1 % of a desk-cpu step). Configs saved before the
+        field existed load as "rgb".
     fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
     position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
     rotary_scale: every frequency of the 3D rotary encoding is multiplied by this (3DDA: 1). Why:
@@ -106,6 +117,7 @@ class PolicyConfig:
     lseg_size: str = "full"
     image_size: int = 160
     token_stride: int = 8
+    patch_inputs: str = "rgb"
     num_cameras: int = 2
     text_dim: int = 512
     text_tokens: int = 16
@@ -156,6 +168,10 @@ class PolicyConfig:
         if self.token_stride != 8 and self.backbone not in ("cnn", "patch"):
             raise ValueError(f"token_stride {self.token_stride} needs the 'cnn' or 'patch' backbone "
                              f"({self.backbone!r} gives stride-8 tokens)")
+        if self.patch_inputs not in PATCH_INPUTS:
+            raise ValueError(f"patch_inputs must be one of {', '.join(map(repr, PATCH_INPUTS))}, got {self.patch_inputs!r}")
+        if self.patch_inputs != "rgb" and self.backbone != "patch":
+            raise ValueError(f"patch_inputs {self.patch_inputs!r} needs the 'patch' backbone, got {self.backbone!r}")
         if self.image_size % 8:
             raise ValueError(f"image_size {self.image_size} must be a multiple of 8 (stride-8 tokens)")
         if self.num_self_attn_layers < 1 or self.fps_factor < 1:

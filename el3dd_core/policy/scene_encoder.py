@@ -59,17 +59,37 @@ class PatchEmbedding(nn.Module):
     cheaper), and what the desk tasks need from a token is mostly its colour and where inside the
     patch it sits, which a linear map of the patch's pixels holds; where the token is in 3D comes
     from the point cloud, not from the features. This costs about 1 % of the CNN's FLOPs.
+
+    With ``metres_per_unit`` (``patch_inputs`` "rgb-xyz") the linear map also reads each pixel's point
+    relative to the token's point (see ``PolicyConfig.patch_inputs``): world offsets in units of
+    ``OFFSET_UNIT`` metres, clipped to +-``OFFSET_CLIP`` units so that a patch straddling the table's
+    edge and the floor far below stays in range.
     """
 
-    def __init__(self, dim: int, stride: int):
+    OFFSET_UNIT = 0.02
+    OFFSET_CLIP = 4.0
+
+    def __init__(self, dim: int, stride: int, metres_per_unit: tuple[float, float, float] | None = None):
         super().__init__()
         self.stride = stride
-        self.proj = nn.Linear(3 * stride * stride, dim)
+        self.with_xyz = metres_per_unit is not None
+        self.proj = nn.Linear((6 if self.with_xyz else 3) * stride * stride, dim)
         self.mlp = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        if self.with_xyz:
+            scale = torch.tensor(metres_per_unit, dtype=torch.float32) / self.OFFSET_UNIT
+            self.register_buffer("offset_scale", scale.repeat_interleave(stride * stride)[:, None, None], persistent=False)
 
-    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) in [0, 1] -> (B, dim, H / stride, W / stride)."""
+    def forward(self, rgb: torch.Tensor, pcd: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, dim, H / stride, W / stride). With xyz: ``pcd`` (B, 3, H, W),
+        normalised, and ``pos`` (B, 3, H / stride, W / stride), the tokens' own points."""
         patches = F.pixel_unshuffle(rgb * 2 - 1, self.stride)  # (B, 3 s^2, h, w): pixels rearranged, no arithmetic
+        if self.with_xyz:
+            if pcd is None or pos is None:
+                raise ValueError("patch_inputs 'rgb-xyz' embeds the point cloud: give pcd and the token positions")
+            s2 = self.stride * self.stride
+            offsets = F.pixel_unshuffle(pcd, self.stride) - pos.repeat_interleave(s2, dim=1)  # channel-major, as the pixels
+            offsets = (offsets * self.offset_scale).clamp(-self.OFFSET_CLIP, self.OFFSET_CLIP)
+            patches = torch.cat([patches, offsets], 1)
         x = self.proj(patches.permute(0, 2, 3, 1))
         return (x + self.mlp(x)).permute(0, 3, 1, 2)
 
@@ -92,7 +112,9 @@ class SceneEncoder(nn.Module):
             self.trunk = LSegTrunk(weights, cfg.lseg_size)
             self.lseg_proj = nn.Conv2d(self.trunk.channels["lseg"], d, 1)
         elif cfg.backbone == "patch":
-            self.patch = PatchEmbedding(d, cfg.token_stride)
+            lo, hi = cfg.position_bounds
+            half = tuple((b - a) / 2 for a, b in zip(lo, hi)) if cfg.patch_inputs == "rgb-xyz" else None
+            self.patch = PatchEmbedding(d, cfg.token_stride, half)
         else:
             self.cnn = SmallCNN(cfg.cnn_width, d, cfg.token_stride)
         concat = cfg.sbert_dim if cfg.sbert_combine == "concat" else 0
@@ -102,8 +124,10 @@ class SceneEncoder(nn.Module):
         self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads, conditioned=False) for _ in range(cfg.num_vl_attn_layers))
         self.rotary = RotaryPositionEncoding3D(d, cfg.rotary_scale)
 
-    def image_features(self, rgb: torch.Tensor | None, features: dict | None) -> torch.Tensor:
-        """(B*ncam, D, h, w) from images (B*ncam, 3, H, W) or cached trunk features."""
+    def image_features(self, rgb: torch.Tensor | None, features: dict | None,
+                       pcd: torch.Tensor | None = None, pos: torch.Tensor | None = None) -> torch.Tensor:
+        """(B*ncam, D, h, w) from images (B*ncam, 3, H, W) or cached trunk features (and, for the patch
+        backbone with xyz, the point cloud (B*ncam, 3, H, W) and the token positions (B*ncam, 3, h, w))."""
         if self.cfg.backbone == "clip_rn50":
             feats = features if features is not None else self.trunk(rgb, ("res3", "res4", "res5"))
             return self.fpn(feats)
@@ -112,7 +136,7 @@ class SceneEncoder(nn.Module):
             return self.lseg_proj(feats["lseg"])
         if rgb is None:
             raise ValueError(f"the {self.cfg.backbone} backbone trains from pixels: cached features cannot be used")
-        return self.patch(rgb) if self.cfg.backbone == "patch" else self.cnn(rgb)
+        return self.patch(rgb, pcd, pos) if self.cfg.backbone == "patch" else self.cnn(rgb)
 
     def language(self, text, text_mask=None, sbert=None):
         """Language tokens (B, L', D) and their mask, with the S-BERT vector combined if configured."""
@@ -137,9 +161,15 @@ class SceneEncoder(nn.Module):
         flat = None if rgb is None else rgb.flatten(0, 1)
         if features is not None:
             features = {k: v.flatten(0, 1) for k, v in features.items()}
-        f = self.image_features(flat, features)
+        pcd_flat = pcd.flatten(0, 1)
+        if self.cfg.backbone == "patch":  # the grid is known before the features: the stem may read the points
+            grid = (pcd.shape[-2] // self.cfg.token_stride, pcd.shape[-1] // self.cfg.token_stride)
+            pos = F.interpolate(pcd_flat, size=grid, mode="bilinear", align_corners=False)
+            f = self.image_features(flat, features, pcd_flat, pos)
+        else:
+            f = self.image_features(flat, features)
+            pos = F.interpolate(pcd_flat, size=f.shape[-2:], mode="bilinear", align_corners=False)
         h, w = f.shape[-2:]
-        pos = F.interpolate(pcd.flatten(0, 1), size=(h, w), mode="bilinear", align_corners=False)
         tokens = f.reshape(b, ncam, -1, h * w).permute(0, 1, 3, 2).reshape(b, ncam * h * w, -1)
         pos = pos.reshape(b, ncam, 3, h * w).permute(0, 1, 3, 2).reshape(b, ncam * h * w, 3)
         lang, text_mask = self.language(text, text_mask, sbert)
