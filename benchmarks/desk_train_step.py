@@ -18,6 +18,7 @@ also times each variant through ``torch.compile`` (``train-ldm --compile compile
 per-step,per-observation`` times both ``fps_update`` settings (``"/fps=per-observation"`` appended).
 ``--token-strides 8,4`` and ``--fps-factors 4,16`` time scene tokens of 8 or 4 pixels and the share of them
 that farthest point sampling keeps (``"/stride=4"``, ``"/fps_factor=16"`` appended where not the preset's).
+``--patch-inputs rgb,rgb-xyz`` times the patch stem with and without the pixels' points (``"/patch=rgb-xyz"``).
 
     python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8 --backbones patch --noise-draws 4 \
         --threads 2 --compile eager,compiled --out benchmarks/results/desk_train_step_compile.json
@@ -41,7 +42,7 @@ import numpy as np
 import torch
 
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
-from el3dd_core.policy.configuration import FPS_UPDATES, preset
+from el3dd_core.policy.configuration import FPS_UPDATES, PATCH_INPUTS, preset
 from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.checkpoint import make_optimizer
 from el3dd_core.training.train_policy import COMPILE_MODES, _collate, split_files
@@ -61,6 +62,7 @@ def main() -> None:
     ap.add_argument("--fps-updates", default="per-step", help="Comma list of per-step, per-observation (fps_update).")
     ap.add_argument("--token-strides", default=None, help="Comma list of 4, 8 (token_stride; default: the preset's).")
     ap.add_argument("--fps-factors", default=None, help="Comma list of fps_factor values (default: the preset's).")
+    ap.add_argument("--patch-inputs", default=None, help="Comma list of rgb, rgb-xyz (patch_inputs; default: the preset's).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -81,6 +83,9 @@ def main() -> None:
     if any(u not in FPS_UPDATES for u in updates):
         raise SystemExit(f"--fps-updates {args.fps_updates!r}: give any of {', '.join(FPS_UPDATES)}")
     base = preset("desk-cpu")
+    inputs = args.patch_inputs.split(",") if args.patch_inputs else [base.patch_inputs]
+    if any(i not in PATCH_INPUTS for i in inputs):
+        raise SystemExit(f"--patch-inputs {args.patch_inputs!r}: give any of {', '.join(PATCH_INPUTS)}")
     try:
         strides = [int(x) for x in args.token_strides.split(",")] if args.token_strides else [base.token_stride]
         factors = [int(x) for x in args.fps_factors.split(",")] if args.fps_factors else [base.fps_factor]
@@ -91,15 +96,16 @@ def main() -> None:
                          "strides are 4 or 8, factors 1 or more")
     variants = {(name if k == 1 else f"{name}/draws={k}") + ("/compiled" if m == "compiled" else "")
                 + ("" if u == "per-step" else f"/fps={u}") + ("" if s == base.token_stride else f"/stride={s}")
-                + ("" if f == base.fps_factor else f"/fps_factor={f}"): (name, k, m, u, s, f)
+                + ("" if f == base.fps_factor else f"/fps_factor={f}")
+                + ("" if i == base.patch_inputs else f"/patch={i}"): (name, k, m, u, s, f, i)
                 for name in args.backbones.split(",") for k in draws for m in modes for u in updates
-                for s in strides for f in factors}
+                for s in strides for f in factors for i in inputs if name == "patch" or i == "rgb"}
     backbones = list(variants)
     models, opts, nets = {}, {}, {}
     for name in backbones:  # the same batches time every variant, interleaved: a fair same-run comparison
         cfg = preset("desk-cpu")
         cfg.backbone, cfg.fps_update = variants[name][0], variants[name][3]
-        cfg.token_stride, cfg.fps_factor = variants[name][4], variants[name][5]
+        cfg.token_stride, cfg.fps_factor, cfg.patch_inputs = variants[name][4], variants[name][5], variants[name][6]
         cfg.text_dim = cfg.sbert_dim = int(disk[0][key].shape[-1])
         cfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
         cfg.diffusion, cfg.vae = "latent", VAEConfig(num_poses=cfg.num_poses).to_dict()
@@ -112,7 +118,7 @@ def main() -> None:
         disk._file(fi)
     g = torch.Generator().manual_seed(0)
     report = {"benchmark": "desk_train_step", "data": str(args.data), "threads": args.threads, "compile": modes,
-              "fps_updates": updates, "token_strides": strides, "fps_factors": factors,
+              "fps_updates": updates, "token_strides": strides, "fps_factors": factors, "patch_inputs": inputs,
               "preset": "desk-cpu", "diffusion": "latent + sbert", "samples": len(disk), "backbones": {}}
     for b in (int(x) for x in args.batches.split(",")):
         load_disk, load_ram, step = [], [], {name: [] for name in backbones}
