@@ -47,8 +47,9 @@ class PolicyConfig:
         the table the same way in every frame, but the gripper camera turns with the hand, so the
         same pixel offset points another way on the table after a yaw; the world offsets say it
         directly, and also carry the patch's 3D shape (a block's top against the table 5 cm below).
-        It costs one wider linear layer (a desk-cpu step about the same time). Configs saved before
-        the field existed load as "rgb".
+        It costs one wider linear layer (a desk-cpu step about the same time). Measured over the desk
+        hour it is worse: 37 % success@1 against 52 % for "rgb" beside it (docs/benchmarks.md, session
+        32), so both presets keep "rgb". Configs saved before the field existed load as "rgb".
     fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
     position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
     rotary_scale: every frequency of the 3D rotary encoding is multiplied by this (3DDA: 1). Why:
