@@ -298,6 +298,43 @@ def test_small_file_pool_closes_files_and_gives_the_same_samples(processed):
         assert "rgb_static" in h
 
 
+@pytest.mark.parametrize("model_size", [None, 96, 37])
+def test_samples_equal_lifting_every_pixel_then_resizing(processed, model_size):
+    """A training sample's points and images are, bit for bit, those of the processing inference applies
+    to a live frame, written out here from the h5 arrays: every pixel lifted, the nearest resize to
+    ``resize``, the crop, then the policy's resize (nearest for points, bilinear for RGB). A faster data
+    path (e.g. lifting only the pixels a sample keeps) must keep to it: float64 pixel indices, for one,
+    pick other gripper pixels than the float32 points do."""
+    import torch.nn.functional as F
+
+    from el3dd_core.encoders.image import prepare_rgb
+
+    _, dst, _ = processed
+    ds = EpisodeDataset(dst, DatasetConfig(observations="frames", model_image_size=model_size))
+    cfg, checked = ds.cfg, 0
+    for i in range(0, len(ds), max(1, len(ds) // 6)):
+        got = ds[i]
+        fi, t, _ = ds.index[i]
+        with h5py.File(dst / ds.files[fi], "r") as h:
+            for c, cam in enumerate(cfg.cameras):
+                depth = torch.from_numpy(h[f"depth_{cam}"][t].astype(np.float32))[None]
+                K = torch.from_numpy(h[f"intrinsics_{cam}"][t : t + 1]).float()
+                T = torch.from_numpy(h[f"T_world_cam_{cam}"][t : t + 1]).float()
+                pts = lift_depth(depth, K, T)
+                if pts.shape[-1] != cfg.resize:
+                    pts = F.interpolate(pts, size=(cfg.resize, cfg.resize), mode="nearest")
+                lo, hi = cfg.crop
+                pts = pts[..., lo:hi, lo:hi]
+                rgb = prepare_rgb(h[f"rgb_{cam}"][t], cfg.resize, cfg.crop)[None]
+                if model_size is not None and model_size != hi - lo:
+                    pts = F.interpolate(pts, size=(model_size, model_size), mode="nearest")
+                    rgb = F.interpolate(rgb, size=(model_size, model_size), mode="bilinear", align_corners=False)
+                assert torch.equal(got["pcd"][c], pts[0]), (i, cam)
+                assert torch.equal(got["rgb"][c], rgb[0]), (i, cam)
+                checked += 1
+    assert checked >= 4
+
+
 def test_memory_cache_gives_the_same_samples_within_its_budget(processed, tiny_rn_name):
     """Kept samples equal freshly read ones, the budget bounds what is kept, and a kept sample is not
     read from disk again (its file's image datasets are gone, yet it still comes back)."""
