@@ -24,7 +24,12 @@ import torch.nn.functional as F
 from report import emit
 
 from el3dd_core.data.calvin_split import DataError
-from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset, lift_depth
+from el3dd_core.data.dataset import (
+    OBSERVATIONS,
+    DatasetConfig,
+    EpisodeDataset,
+    lift_depth,
+)
 from el3dd_core.encoders.image import prepare_rgb
 from el3dd_core.policy.configuration import preset
 
@@ -51,7 +56,7 @@ def _ms(fn, items) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk (or CALVIN) dataset.")
-    ap.add_argument("--observations", default="mixed", choices=("keyposes", "frames", "mixed"))
+    ap.add_argument("--observations", default="mixed", choices=OBSERVATIONS)
     ap.add_argument("--cache-gb", type=float, default=4.0, help="The cache budget (per process under torchrun).")
     ap.add_argument("--draws", type=int, default=133_000, help="Samples one process draws in the hour.")
     ap.add_argument("--samples", type=int, default=400, help="Timed samples (after as many of warm-up).")
