@@ -48,6 +48,9 @@ class DemoConfig:
     plan_pace: metres per env step at which the evaluated plans are executed (``evaluate --plan-pace``);
     None executes every pose of a plan, one per step, as 3DDA. Why 0.012: the desk expert's pace;
     one pose per step made the desk policies creep (session 17: 23 % -> 49 % success@1 for one policy).
+    lr: the policy's constant AdamW rate. Why 6e-4, twice 3DDA's 3e-4: a desk hour is short of steps,
+        and two training seeds at 6e-4 (avg len 1.24 and 0.95 over 100 chains, sessions 33-34) both
+        beat every one-process hour at 3e-4 (0.52-0.88); 1.2e-3 was worse than 6e-4 (session 34).
     """
 
     minutes: float = 30.0
@@ -63,6 +66,7 @@ class DemoConfig:
     observations: str = "mixed"
     noise_draws: int = 8
     plan_pace: float | None = 0.012
+    lr: float = 6e-4
 
     def __post_init__(self):
         if self.minutes <= 0:
@@ -77,6 +81,8 @@ class DemoConfig:
             raise ValueError(f"observations must be one of {', '.join(OBSERVATIONS)}, got {self.observations!r}")
         if self.noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
         if self.plan_pace is not None and not self.plan_pace > 0:
             raise ValueError(f"plan_pace must be a positive distance per step in metres or None, got {self.plan_pace}")
         if self.episodes is None:  # see the module docstring
@@ -103,6 +109,16 @@ class DemoConfig:
     def max_train_minutes(self) -> float:
         """At most half the budget goes to the policy: ``train_minutes`` when set."""
         return self.train_minutes if self.train_minutes is not None else 0.5 * self.minutes
+
+
+def started_lr(run: Path, lr: float) -> float:
+    """The rate a half-trained demo policy in ``run`` was started with, else ``lr``. Why: train-ldm
+    refuses to resume at another rate, and a demo folder begun before the demo's rate changed (3e-4
+    until session 34) should finish as it began, not stop with that error."""
+    started = run / "train_config.json"
+    if not started.exists():
+        return lr
+    return float(json.loads(started.read_text())["train"].get("lr", lr))
 
 
 def sentence_encoder() -> tuple[object, str]:
@@ -201,7 +217,7 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
                            components=("sbert",), vae=str(vae_dir), max_minutes=left,
                            ema_decay=cfg.ema_decay, memory_cache_gb=3.0,  # RAM for read samples (speed only)
                            instructions="paraphrases", observations=cfg.observations,
-                           noise_draws=cfg.noise_draws)
+                           noise_draws=cfg.noise_draws, lr=started_lr(run, cfg.lr))
         tick = stage("train-ldm", None)
         with _timed(summary, "train-ldm", summary_path):
             r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(),

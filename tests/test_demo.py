@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from el3dd_core.demo import DemoConfig, run_demo
+from el3dd_core.demo import DemoConfig, run_demo, started_lr
 
 
 @pytest.mark.slow
@@ -28,7 +28,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     # eight noise draws, the FPS tokens once per observation (the desk-cpu preset)
     assert json.loads((tmp_path / "demo" / "eval" / "eval_config.json").read_text())["plan_pace"] == 0.012
     trained = json.loads((tmp_path / "demo" / "policy" / "train_config.json").read_text())["train"]
-    assert trained["observations"] == "mixed" and trained["noise_draws"] == 8
+    assert trained["observations"] == "mixed" and trained["noise_draws"] == 8 and trained["lr"] == 6e-4
     saved = json.loads((tmp_path / "demo" / "policy" / "final" / "config.json").read_text())
     assert saved["fps_update"] == "per-observation"
     spent = json.loads((tmp_path / "demo" / "demo.json").read_text())
@@ -59,6 +59,8 @@ def test_demo_config_derives_the_budget():
         DemoConfig(ema_decay=1.0)
     with pytest.raises(ValueError, match="plan_pace"):
         DemoConfig(plan_pace=0.0)
+    with pytest.raises(ValueError, match="lr"):
+        DemoConfig(lr=0.0)
     assert DemoConfig(plan_pace=None).plan_pace is None  # every pose, one per step (3DDA)
     with pytest.raises(ValueError, match="observations must be one of"):
         DemoConfig(observations="keypose")
@@ -84,3 +86,10 @@ def test_an_interrupted_stage_still_counts_against_the_budget(tmp_path):
             raise KeyboardInterrupt
     saved = json.loads(path.read_text())["stage_seconds"]["train-ldm"]
     assert 60.0 <= saved < 61.0  # added to what an earlier run had spent, and saved for the resume
+
+
+def test_a_resumed_demo_policy_keeps_the_rate_it_started_with(tmp_path):
+    assert started_lr(tmp_path / "policy", 6e-4) == 6e-4  # nothing started: the demo's rate
+    (tmp_path / "policy").mkdir()
+    (tmp_path / "policy" / "train_config.json").write_text(json.dumps({"train": {"lr": 3e-4}}))
+    assert started_lr(tmp_path / "policy", 6e-4) == 3e-4  # begun before the rate changed: finishes at 3e-4
