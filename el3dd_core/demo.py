@@ -118,7 +118,9 @@ def started_lr(run: Path, lr: float) -> float:
     started = run / "train_config.json"
     if not started.exists():
         return lr
-    return float(json.loads(started.read_text())["train"].get("lr", lr))
+    from el3dd_core.training.train_policy import started_options
+
+    return float(started_options(started).get("lr", lr))
 
 
 def sentence_encoder() -> tuple[object, str]:

@@ -93,3 +93,6 @@ def test_a_resumed_demo_policy_keeps_the_rate_it_started_with(tmp_path):
     (tmp_path / "policy").mkdir()
     (tmp_path / "policy" / "train_config.json").write_text(json.dumps({"train": {"lr": 3e-4}}))
     assert started_lr(tmp_path / "policy", 6e-4) == 3e-4  # begun before the rate changed: finishes at 3e-4
+    (tmp_path / "policy" / "train_config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="train_config.json: not a train-ldm run config"):
+        started_lr(tmp_path / "policy", 6e-4)  # one line naming the file, not a traceback

@@ -360,6 +360,9 @@ def test_noise_draw_runs_resume_exactly_and_refuse_other_draws(h5data, tmp_path)
     train(h5data, tmp_path / "one", _cfg(steps=6, val_every=0), resume=True, policy_config=PolicyConfig(**TINY))
     with pytest.raises(ValueError, match="noise_draws must be >= 1"):
         TrainConfig(noise_draws=0)
+    path.write_text(json.dumps({"data": "elsewhere"}))  # not a run config: one line naming it, no KeyError
+    with pytest.raises(ValueError, match=r"train_config.json: not a train-ldm run config \(KeyError"):
+        train(h5data, tmp_path / "one", _cfg(steps=8, val_every=0), resume=True, policy_config=PolicyConfig(**TINY))
 
 
 def test_rank_slices_of_noise_draws_average_to_the_global_batch(h5data):

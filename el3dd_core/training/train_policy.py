@@ -215,6 +215,18 @@ RESUME_FIXED_FIELDS = ("observations", "instructions", "noise_draws", "augment",
                        "weight_decay", "ema_decay")
 
 
+def started_options(path: Path) -> dict:
+    """The training options a run's ``train_config.json`` was started with. A file that is not one
+    (hand-edited, or from another tool) is a one-line ``ValueError`` naming it, not a KeyError."""
+    try:
+        options = json.loads(Path(path).read_text())["train"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a train-ldm run config ({type(e).__name__}: {e})") from None
+    if not isinstance(options, dict):
+        raise ValueError(f"{path}: not a train-ldm run config ('train' is not an object)")
+    return options
+
+
 def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = False,
           on_step: Callable[[int, dict], None] | None = None, policy_config: PolicyConfig | None = None) -> dict:
     data, run = Path(data), Path(run)
@@ -302,7 +314,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
 
         if run_cfg_path.exists():
             started = {"instructions": "recorded", "noise_draws": 1,  # runs started before these fields
-                       **json.loads(run_cfg_path.read_text())["train"]}
+                       **started_options(run_cfg_path)}
             now = json.loads(json.dumps(asdict(cfg)))
             changed = [f"{k}: {started.get(k)!r} != {now[k]!r}" for k in RESUME_FIXED_FIELDS if started.get(k, now[k]) != now[k]]
             if changed:
