@@ -215,7 +215,7 @@ def train_ldm(
     from el3dd_core.data.calvin_split import DataError
     from el3dd_core.encoders.text import EncoderError
     from el3dd_core.policy.configuration import preset
-    from el3dd_core.training.train_policy import TrainConfig, train
+    from el3dd_core.training.train_policy import TrainConfig, train, unfinished_schedule
     from el3dd_core.vae.modeling import VAECheckpointError
 
     diffusion = diffusion or ("latent" if vae is not None else "action")
@@ -284,6 +284,9 @@ def train_ldm(
                            (DataError, EncoderError, VAECheckpointError, ValueError), "checkpoints", out)
     last = result["history"][-1] if result["history"] else {}
     console.print(f"trained {result['step']} steps -> {out / 'final'}" + (f" (val {last})" if last else ""), soft_wrap=True)
+    unfinished = unfinished_schedule(cfg, result["step"])
+    if unfinished:
+        console.print(f"note: {unfinished}", style="yellow", soft_wrap=True)
 
 
 @app.command("train-vae")

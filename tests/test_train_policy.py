@@ -8,7 +8,7 @@ import torch
 from safetensors.torch import load_file
 
 from el3dd_core.policy.configuration import PolicyConfig
-from el3dd_core.training.train_policy import TrainConfig, ema_decay_at, learning_rate, split_files, train
+from el3dd_core.training.train_policy import TrainConfig, ema_decay_at, learning_rate, split_files, train, unfinished_schedule
 
 TINY = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_tokens=1,
             num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=1,
@@ -266,6 +266,23 @@ def test_learning_rate_schedules():
     assert learning_rate(TrainConfig(steps=5, lr=2e-4), 3) == 2e-4  # the reference: constant, no warmup
     with pytest.raises(ValueError, match="lr must be > 0"):
         TrainConfig(lr=0)
+
+
+def test_unfinished_cosine_schedule_is_noted():
+    cos = TrainConfig(steps=100, lr=1e-3, lr_schedule="cosine", warmup_steps=10)
+    note = unfinished_schedule(cos, 55)
+    assert "step 55 of 100" in note and "rate 0.0005" in note and "--steps" in note
+    assert unfinished_schedule(cos, 100) is None  # the schedule ran to its end
+    assert unfinished_schedule(TrainConfig(steps=100, lr=1e-3), 55) is None  # a constant rate has no end to miss
+
+
+def test_cli_notes_a_cosine_schedule_the_clock_stopped(h5data, tmp_path):
+    """Session 36's trap: a budgeted cosine run with more --steps than the clock allows ends at a high rate."""
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"),
+                        "--steps", "50", "--lr-schedule", "cosine", "--max-minutes", "0.0001",
+                        "--val-every", "0", "--checkpoint-every", "0"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "the clock stopped the cosine schedule at step 1 of 50" in " ".join(r.stderr.split())
 
 
 def test_cosine_run_resumes_on_its_curve_and_logs_the_rate(h5data, tmp_path):

@@ -139,6 +139,18 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * warm * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def unfinished_schedule(cfg: TrainConfig, step: int) -> str | None:
+    """A one-line note when training stopped (by ``max_minutes``) at ``step`` before a cosine schedule
+    reached 0, else None. Why: the cosine's horizon is ``steps``, not the clock, so a budgeted run with
+    too many steps ends at a rate the schedule never meant to stop at (docs/benchmarks.md, session 36:
+    with session 35's step count, a slower machine would have stopped at 2.8e-4 of a 1.2e-3 peak)."""
+    if cfg.lr_schedule != "cosine" or step >= cfg.steps:
+        return None
+    return (f"the clock stopped the cosine schedule at step {step} of {cfg.steps}, at rate "
+            f"{learning_rate(cfg, max(0, step - 1)):.3g} (peak {cfg.lr:.3g}), not 0: give --steps what "
+            f"--max-minutes trains on this machine for the rate to decay")
+
+
 def ema_decay_at(decay: float, step: int) -> float:
     """The EMA's decay at optimizer step ``step`` (0-based): ``min(decay, (1 + step) / (10 + step))``.
 
