@@ -26,6 +26,10 @@ that farthest point sampling keeps (``"/stride=4"``, ``"/fps_factor=16"`` append
 Samples are read as ``train-ldm`` reads them, resized to the policy's input size in the dataset (since
 session 21; before, the step resized them). The optimizer is el3dd's (fused AdamW, ``make_optimizer``).
 
+``ema_update_ms`` times one update of the weights' moving average (``train-ldm --ema``, once per step)
+over the first variant's trainable tensors: a loop of ``mul_``/``add_`` per tensor against el3dd's one
+foreach kernel (``update_ema``).
+
 The memory-cache rows read the same samples twice and time the second pass, so they show a
 cache that holds the whole set; the disk rows first open every file and read its small arrays,
 as a long run has done after its first few thousand samples.
@@ -45,7 +49,7 @@ from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
 from el3dd_core.policy.configuration import FPS_UPDATES, PATCH_INPUTS, preset
 from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.checkpoint import make_optimizer
-from el3dd_core.training.train_policy import COMPILE_MODES, _collate, split_files
+from el3dd_core.training.train_policy import COMPILE_MODES, _collate, split_files, update_ema
 from el3dd_core.vae.configuration import VAEConfig
 from report import emit
 
@@ -150,6 +154,25 @@ def main() -> None:
                 per_sample = row[f"load_{src}_ms_per_sample"] + row["step_ms_per_sample"]
                 row[f"samples_per_s_{src}"] = round(1000 / per_sample, 1)
             report["backbones"].setdefault(name, {})[str(b)] = row
+    weights = [p.detach() for p in models[backbones[0]].parameters() if p.requires_grad]
+    ema = [w.clone() for w in weights]
+
+    def per_tensor():
+        with torch.no_grad():
+            for e, w in zip(ema, weights):
+                e.mul_(0.9997).add_(w, alpha=1 - 0.9997)
+
+    timed = {}
+    for label, fn in (("per_tensor", per_tensor), ("foreach", lambda: update_ema(ema, weights, 0.9997))):
+        fn()
+        rounds = []
+        for _ in range(max(args.repeats, 5)):
+            t = time.perf_counter()
+            for _ in range(20):
+                fn()
+            rounds.append((time.perf_counter() - t) / 20)
+        timed[label] = round(1000 * float(np.median(rounds)), 3)
+    report["ema_update_ms"] = {"tensors": len(weights), **timed}  # train-ldm --ema: once per step
     emit(report, args.out)
 
 

@@ -37,11 +37,22 @@ def _resumed_equals_uninterrupted(data, tmp_path, **cfg) -> dict:
     b = load_file(str(tmp_path / "part" / "final" / "model.safetensors"))
     for k in a:
         assert torch.equal(a[k], b[k]), k
+    if (tmp_path / "full" / "final_ema").exists():  # the moving average continues across the resume too
+        ea = load_file(str(tmp_path / "full" / "final_ema" / "model.safetensors"))
+        eb = load_file(str(tmp_path / "part" / "final_ema" / "model.safetensors"))
+        assert any(not torch.equal(ea[k], a[k]) for k in a)
+        for k in ea:
+            assert torch.equal(ea[k], eb[k]), k
     return a
 
 
 def test_resume_equals_uninterrupted(h5data, tmp_path):
     _resumed_equals_uninterrupted(h5data, tmp_path)
+
+
+def test_resume_with_ema_equals_uninterrupted(h5data, tmp_path):
+    """The EMA's foreach update pairs each average with its weight; a resume loads the average anew."""
+    _resumed_equals_uninterrupted(h5data, tmp_path, ema_decay=0.9, val_every=0)
 
 
 def test_refuses_existing_run_and_unprocessed_data(h5data, tmp_path):

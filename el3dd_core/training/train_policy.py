@@ -188,6 +188,16 @@ def _dist() -> tuple[int, int]:
     return 0, 1
 
 
+def update_ema(ema: list[torch.Tensor], weights: list[torch.Tensor], decay: float) -> None:
+    """``ema = decay * ema + (1 - decay) * weights``, in place, for every tensor in one foreach kernel.
+
+    Why not a loop of ``mul_``/``add_``: that is two kernels per tensor; for a desk-cpu policy's ~200
+    tensors on one CPU thread it took 1.3-2.5 ms a step against 0.3-0.5 ms (``benchmarks/desk_train_step.py``,
+    ``ema_update_ms``), under 1 % of a ~140 ms step: small, but free."""
+    with torch.no_grad():
+        torch._foreach_lerp_(ema, weights, 1 - decay)
+
+
 def rank_slices(rank: int, per_rank: int, noise_draws: int) -> tuple[slice, slice]:
     """This rank's slice of the global batch's observations, and of its noise rows (``noise_draws``
     per observation, observation-major: see ``DiffuserActor.draw_noise``)."""
@@ -341,7 +351,11 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)
         load_optimizer(opt, model, ckpt)
         if ema is not None and (ckpt / "ema.safetensors").exists():
-            ema = load_file(str(ckpt / "ema.safetensors"))
+            saved_ema = load_file(str(ckpt / "ema.safetensors"))
+            if saved_ema.keys() != ema.keys():
+                raise ValueError(f"{ckpt / 'ema.safetensors'}: its tensors are not this policy's trainable weights "
+                                 f"({len(saved_ema)} saved, {len(ema)} trainable); resume with the options it was started with")
+            ema = saved_ema
         state = json.loads((ckpt / "trainer_state.json").read_text())
         start, history = int(state["step"]), state.get("history", [])
     elif rank == 0:
@@ -358,6 +372,10 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             dynamo_config.optimize_ddp = False
         net = torch.compile(net, dynamic=False)
     per_rank = cfg.batch_size // world
+    if ema is not None:
+        named = dict(model.named_parameters())
+        ema_tensors = list(ema.values())
+        ema_weights = [named[n].detach() for n in ema]
 
     def checkpoint(step: int) -> None:
         if rank == 0:
@@ -392,11 +410,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
                 group["lr"] = learning_rate(cfg, step)
             opt.step()
             if ema is not None:
-                decay = ema_decay_at(cfg.ema_decay, step)
-                with torch.no_grad():
-                    for n, p in model.named_parameters():
-                        if n in ema:
-                            ema[n].mul_(decay).add_(p.detach(), alpha=1 - decay)
+                update_ema(ema_tensors, ema_weights, ema_decay_at(cfg.ema_decay, step))
             step += 1
             log = {k: round(float(v.detach()), 5) for k, v in out.items()}
             log["lr"] = learning_rate(cfg, step - 1)
