@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from el3dd_cli.ui import console, fail, progress_bar, run_stage
+from el3dd_cli.ui import DEVICE_HELP, console, fail, progress_bar, run_stage
 
 
 def _parse_shard(shard: str | None) -> tuple[int, int]:
@@ -72,6 +72,7 @@ def evaluate(
                                      "observation); default: the policy's own scheduler (DDPM)."),
     inference: str = typer.Option("eager", "--inference",
                                   help="eager, or compiled (torch.compile the denoiser: ~30 s per worker, then 1.25-1.4x faster steps)."),
+    device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
     seed: int = typer.Option(0, "--seed"),
     shard: str = typer.Option(None, "--shard", help="i/n: evaluate every n-th chain from i (default under torchrun: RANK/WORLD_SIZE)."),
     record: str = typer.Option("", "--record", help="Comma list of chain indices to record for el3dd visualize."),
@@ -89,7 +90,7 @@ def evaluate(
     try:
         cfg = EvalConfig(policy=policy, env=env, calvin_config=calvin_config, chains=chains, step_budget=step_budget,
                          replan_every=replan_every, inference_steps=inference_steps, candidates=candidates,
-                         inference=inference, seed=seed, plan_pace=plan_pace, sampler=sampler,
+                         inference=inference, seed=seed, plan_pace=plan_pace, sampler=sampler, device=device,
                          shard=_parse_shard(shard), record=_parse_record(record))
         check_agent(cfg)
     except (ValueError, EnvError, AgentError) as e:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from el3dd_cli.ui import console, fail, progress_bar, run_stage
+from el3dd_cli.ui import DEVICE_HELP, console, fail, progress_bar, run_stage
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="el3dd: language-conditioned 3D diffusion policies (EL3DD / 3D Diffuser Actor) on CALVIN and the built-in desk.")
@@ -209,6 +209,7 @@ def train_ldm(
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
                                           help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
+    device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
     """Train a policy: the 3DDA baseline (action diffusion) or EL3DD (latent diffusion, sbert); torchrun for data parallel."""
@@ -235,7 +236,7 @@ def train_ldm(
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
                           feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,
                           augment=augment, memory_cache_gb=memory_cache_gb, instructions=instructions,
-                          noise_draws=noise_draws, compile=compile_mode)
+                          noise_draws=noise_draws, compile=compile_mode, device=device)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:
@@ -283,7 +284,7 @@ def train_ldm(
         result = run_stage(progress, lambda: train(data, out, cfg, resume=resume, on_step=on_step, policy_config=pcfg),
                            (DataError, EncoderError, VAECheckpointError, ValueError), "checkpoints", out)
     last = result["history"][-1] if result["history"] else {}
-    console.print(f"trained {result['step']} steps -> {out / 'final'}" + (f" (val {last})" if last else ""), soft_wrap=True)
+    console.print(f"trained {result['step']} steps on {result['device']} -> {out / 'final'}" + (f" (val {last})" if last else ""), soft_wrap=True)
     unfinished = unfinished_schedule(cfg, result["step"])
     if unfinished:
         console.print(f"note: {unfinished}", style="yellow", soft_wrap=True)

@@ -10,6 +10,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 console = Console(stderr=True)
 
+DEVICE_HELP = ("auto (a CUDA GPU when torch sees one, else the CPU), cpu, cuda or cuda:N; "
+               "under torchrun, auto and cuda mean each process's cuda:LOCAL_RANK")
+
 
 def progress_bar() -> Progress:
     return Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), MofNCompleteColumn(),

@@ -14,6 +14,8 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from el3dd_core.devices import seeded_randn
+
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 
 
@@ -97,7 +99,7 @@ class NoiseScheduler:
         prev = t - self.step_ratio
         ac = self.alphas_cumprod
         a_t = ac[t]
-        a_prev = ac[prev] if prev >= 0 else torch.tensor(1.0)
+        a_prev = ac[prev] if prev >= 0 else torch.tensor(1.0)  # 0-d CPU tensors: they combine with any device's
         b_t, b_prev = 1 - a_t, 1 - a_prev
         if self.cfg.prediction_type == "epsilon":
             x0 = (sample - b_t.sqrt() * model_output) / a_t.sqrt()
@@ -112,14 +114,14 @@ class NoiseScheduler:
             mean = (a_prev.sqrt() * beta_t / b_t) * x0 + (alpha_t.sqrt() * b_prev / b_t) * sample
             if t > 0:
                 var = torch.clamp(b_prev / b_t * beta_t, min=1e-20)
-                noise = torch.randn(sample.shape, generator=generator, dtype=sample.dtype, device=sample.device)
+                noise = seeded_randn(sample.shape, generator, sample)
                 mean = mean + var.sqrt() * noise
             return mean
         var = (b_prev / b_t) * (1 - a_t / a_prev)
         std = self.cfg.eta * var.sqrt()
         out = a_prev.sqrt() * x0 + (1 - a_prev - std**2).sqrt() * eps
         if self.cfg.eta > 0:
-            noise = torch.randn(sample.shape, generator=generator, dtype=sample.dtype, device=sample.device)
+            noise = seeded_randn(sample.shape, generator, sample)
             out = out + std * noise
         return out
 

@@ -30,7 +30,7 @@ class PolicyAgent:
 
     def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
                  inference_steps: int | None = None, inference: str = "eager", candidates: int = 1,
-                 plan_pace: float | None = None, sampler: str | None = None):
+                 plan_pace: float | None = None, sampler: str | None = None, device: str = "cpu"):
         from el3dd_core.diffusion.scheduler import SAMPLERS
         from el3dd_core.policy.inference import Policy
 
@@ -43,7 +43,7 @@ class PolicyAgent:
         self.sampler = sampler
         self.candidates = candidates
         self.path = resolve_policy_path(path)
-        self.policy = Policy.from_pretrained(self.path, inference=inference)
+        self.policy = Policy.from_pretrained(self.path, inference=inference, device=device)
         missing = [c for c in self.policy.cameras if c not in env_cameras]
         if missing:
             raise AgentError(f"{self.path}: trained on camera(s) {', '.join(missing)} that this simulator does not have "
@@ -183,12 +183,12 @@ def resolve_policy_path(path: str | Path) -> Path:
 
 def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,
                inference: str = "eager", candidates: int = 1, plan_pace: float | None = None,
-               sampler: str | None = None):
-    """``spec``: expert | random | zero | a policy folder."""
+               sampler: str | None = None, device: str = "cpu"):
+    """``spec``: expert | random | zero | a policy folder (run on ``device``)."""
     if spec == "expert":
         return ExpertAgent(env)
     if spec == "random":
         return RandomAgent()
     if spec == "zero":
         return ZeroAgent()
-    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference, candidates, plan_pace, sampler)
+    return PolicyAgent(spec, env.cameras, replan_every, inference_steps, inference, candidates, plan_pace, sampler, device)

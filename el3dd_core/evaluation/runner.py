@@ -37,6 +37,9 @@ class EvalConfig:
     sampler: the reverse diffusion process (None: the policy's own, DDPM; "ddpm", "ddim", or
         "ddim-zero": DDIM from zero noise, one deterministic plan per observation); see
         ``diffusion.scheduler.inference_scheduler``.
+    device: where a policy runs (``el3dd_core.devices``: auto, cpu, cuda, cuda:N). A GPU evaluation's
+        plans agree with the CPU's to rounding, but a closed loop can amplify rounding, so a folder
+        evaluated on a GPU resumes and merges with GPU shards only (CPU folders stay as they were).
     shard: (i, n): this process evaluates chains i, i+n, i+2n, ...
     record: chain indices whose every step is recorded for ``el3dd visualize``.
     """
@@ -53,6 +56,7 @@ class EvalConfig:
     seed: int = 0
     plan_pace: float | None = None
     sampler: str | None = None
+    device: str = "cpu"
     shard: tuple[int, int] = (0, 1)
     record: tuple[int, ...] = ()
 
@@ -79,6 +83,9 @@ class EvalConfig:
 
         if self.inference not in INFERENCE_MODES:
             raise ValueError(f"inference must be one of {', '.join(INFERENCE_MODES)}, got {self.inference!r}")
+        from el3dd_core.devices import check_device_name
+
+        check_device_name(self.device)
         i, n = self.shard
         if not (n >= 1 and 0 <= i < n):
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
@@ -100,6 +107,11 @@ class EvalConfig:
             d.pop("plan_pace")
         if self.sampler is None:
             d.pop("sampler")
+        from el3dd_core.devices import resolve_device
+
+        d.pop("device")  # the reference agents compute nothing on it
+        if self.policy not in ("expert", "random", "zero") and resolve_device(self.device).type != "cpu":
+            d["device"] = resolve_device(self.device).type
         d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
         return d
 
@@ -145,7 +157,7 @@ def _init_worker(cfg: EvalConfig, threads: int) -> None:
     torch.set_num_threads(threads)
     env = make_env(cfg.env, cfg.calvin_config)
     _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference,
-                                                                   cfg.candidates, cfg.plan_pace, cfg.sampler),
+                                                                   cfg.candidates, cfg.plan_pace, cfg.sampler, cfg.device),
                    instructions=dict(EVAL_INSTRUCTIONS))
 
 
@@ -174,7 +186,13 @@ def check_agent(cfg: EvalConfig) -> None:
 
         require_calvin_env()
     if cfg.policy not in ("expert", "random", "zero"):
+        from el3dd_core.devices import resolve_device
         from el3dd_core.evaluation.agents import PolicyAgent
+
+        try:
+            resolve_device(cfg.device)
+        except ValueError as e:
+            raise AgentError(f"--device: {e}") from None
         from el3dd_core.policy.modeling import CheckpointError
 
         try:
@@ -234,6 +252,14 @@ def _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chai
     flight are re-run one by one in a pool of their own: the one that kills its worker alone is
     marked failed, the innocent ones get their normal result."""
 
+    import multiprocessing as mp
+
+    from el3dd_core.devices import resolve_device
+
+    # CUDA cannot be initialised again in a forked child: GPU workers start fresh interpreters
+    learned = cfg.policy not in ("expert", "random", "zero")
+    context = mp.get_context("spawn") if learned and resolve_device(cfg.device).type == "cuda" else None
+
     def finish(result: dict) -> None:
         log.append(result)
         if on_chain is not None:
@@ -242,7 +268,7 @@ def _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chai
     def drain(queue: list[int], n: int) -> list[int]:
         """Run the queue; -> the chains in flight if a worker died (the rest stay queued)."""
         running = {}
-        with ProcessPoolExecutor(n, initializer=_init_worker, initargs=(cfg, threads)) as pool:
+        with ProcessPoolExecutor(n, initializer=_init_worker, initargs=(cfg, threads), mp_context=context) as pool:
             try:
                 while queue or running:
                     while queue and len(running) < n:

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from el3dd_core.data.dataset import lift_depth
+from el3dd_core.devices import resolve_device, to_device
 from el3dd_core.encoders.image import prepare_rgb
 from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, sixd_to_matrix
 from el3dd_core.geometry.trajectory import gripper_state
@@ -30,12 +31,16 @@ INFERENCE_MODES = ("eager", "compiled")
 class Policy:
     """``inference``: "eager", or "compiled" (the denoiser's forward through ``torch.compile``: the
     first prediction compiles, about 30 s on 2 cores; then each step runs 1.25-1.4x faster on CPU,
-    matching eager to ~1e-6; benchmarks.md). Worth it for long evaluations, not for one plan."""
+    matching eager to ~1e-6; benchmarks.md). Worth it for long evaluations, not for one plan.
 
-    def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None, inference: str = "eager"):
+    ``device``: where the model runs (``el3dd_core.devices``; None keeps the model where it is). The
+    observation is processed on the CPU and moved; the noise is drawn on the CPU generator given."""
+
+    def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None, inference: str = "eager",
+                 device: str | None = None):
         if inference not in INFERENCE_MODES:
             raise ValueError(f"inference must be one of {', '.join(INFERENCE_MODES)}, got {inference!r}")
-        self.model = model.eval()
+        self.model = (model if device is None else model.to(resolve_device(device))).eval()
         if inference == "compiled":
             self.model.denoiser.forward = torch.compile(self.model.denoiser.forward, dynamic=False)
         self.inference = inference
@@ -45,12 +50,13 @@ class Policy:
         self._text_cache: dict[str, tuple] = {}
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, text_encoder=None, inference: str = "eager") -> "Policy":
+    def from_pretrained(cls, path: str | Path, text_encoder=None, inference: str = "eager",
+                        device: str = "cpu") -> "Policy":
         path = Path(path)
         proc = path / "processor.json"
         if not proc.exists():
             raise CheckpointError(f"{path}: no processor.json (not a policy written by el3dd train-ldm)")
-        return cls(DiffuserActor.from_pretrained(path), json.loads(proc.read_text()), text_encoder, inference)
+        return cls(DiffuserActor.from_pretrained(path), json.loads(proc.read_text()), text_encoder, inference, device)
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -116,9 +122,13 @@ class Policy:
         rgb, pcd = self._camera_inputs(observation)
         grip = gripper_state(robot_obs)
         text, mask, sbert = self._text(instruction)
-        inputs = self.model.prepare_inputs(pcd, torch.from_numpy(grip)[None, None], text, mask, rgb, sbert=sbert)
+        pcd, rgb, curr, text, mask, sbert = to_device((pcd, rgb, torch.from_numpy(grip)[None, None], text, mask, sbert),
+                                                      self.model.device)
+        inputs = self.model.prepare_inputs(pcd, curr, text, mask, rgb, sbert=sbert)
         raw = {} if trace is not None else None
-        out = self.model.sample(inputs, generator, steps, raw, candidates, sampler)
+        cpu = torch.device("cpu")
+        out = to_device(self.model.sample(inputs, generator, steps, raw, candidates, sampler), cpu)
+        raw = to_device(raw, cpu)
         if trace is not None:
             trace["denoising"] = [(xyz[0].double().numpy() + robot_obs[:3], p[0].numpy()) for xyz, p in raw["steps"]]
             trace["fps_xyz"] = raw["fps_xyz"][0].double().numpy() + robot_obs[:3]

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from el3dd_core.devices import seeded_randn, to_device
 from el3dd_core.diffusion.losses import dda_loss
 from el3dd_core.diffusion.scheduler import NoiseScheduler, inference_scheduler
 from el3dd_core.policy.configuration import PolicyConfig
@@ -44,6 +45,10 @@ class DiffuserActor(nn.Module):
         lo, hi = cfg.position_bounds
         self.register_buffer("pos_lo", torch.tensor(lo), persistent=False)
         self.register_buffer("pos_hi", torch.tensor(hi), persistent=False)
+
+    @property
+    def device(self) -> torch.device:
+        return self.pos_lo.device
 
     # ------------------------------------------------------------ processing
     def normalize_pos(self, x: torch.Tensor) -> torch.Tensor:
@@ -123,6 +128,9 @@ class DiffuserActor(nn.Module):
                                      batch.get("rgb"), batch.get("features"), batch[sbert_key] if sbert_key else None)
         ctx, lang, mask = self.encode(inputs)
         traj, traj_open = batch["trajectory"], batch["trajectory_open"]
+        if noise is None:  # drawn on the CPU, as the training loop draws it, whatever the model's device
+            noise = self.draw_noise(traj.shape[0], generator)
+        noise = to_device(noise, traj.device)
         k = 1 if noise is None else noise[0].shape[0] // traj.shape[0]
         if noise is not None and noise[0].shape[0] != k * traj.shape[0]:
             raise ValueError(f"noise for {noise[0].shape[0]} rows does not fit a batch of {traj.shape[0]}")
@@ -130,7 +138,7 @@ class DiffuserActor(nn.Module):
             ctx, lang, mask = repeat_batch((ctx, lang, mask), k)
         rep = (lambda x: x.repeat_interleave(k, 0)) if k > 1 else (lambda x: x)  # noqa: E731
         if self.vae is not None:
-            t, eps, _ = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
+            t, eps, _ = noise
             with torch.no_grad():
                 mean, _ = self.vae.encode(traj, traj_open[..., 0])
             z0 = rep(mean * self.vae.cfg.scale_factor)  # the encoder mean: deterministic targets
@@ -138,7 +146,7 @@ class DiffuserActor(nn.Module):
             loss = F.mse_loss(pred, self._target(self.latent_scheduler, eps, z0))
             return {"loss": loss, "latent": loss.detach()}
         pos, rot = rep(self.normalize_pos(traj[..., :3])), rep(traj[..., 3:])
-        t, eps_pos, eps_rot = noise if noise is not None else self.draw_noise(traj.shape[0], generator)
+        t, eps_pos, eps_rot = noise
         noisy = torch.cat([self.pos_scheduler.add_noise(pos, eps_pos, t), self.rot_scheduler.add_noise(rot, eps_rot, t)], -1)
         pred_pos, pred_rot, open_logits = self.denoiser(noisy, t, ctx, lang, mask)
         return dda_loss(pred_pos, self._target(self.pos_scheduler, eps_pos, pos), pred_rot,
@@ -196,10 +204,10 @@ class DiffuserActor(nn.Module):
         rot_sched, _ = inference_scheduler(self.rot_scheduler, sampler)
         pos_sched.set_timesteps(steps)
         rot_sched.set_timesteps(steps)
-        x = torch.randn((b, p, 3 + r), generator=generator) * scale
+        x = seeded_randn((b, p, 3 + r), generator, self.pos_lo) * scale
         open_logits = None
         for t in pos_sched.timesteps:
-            tt = torch.full((b,), int(t), dtype=torch.long)
+            tt = torch.full((b,), int(t), dtype=torch.long, device=x.device)
             eps_pos, eps_rot, open_logits = self.denoiser(x, tt, ctx, lang, mask)
             x = torch.cat([pos_sched.step(eps_pos, int(t), x[..., :3], generator),
                            rot_sched.step(eps_rot, int(t), x[..., 3:], generator)], -1)
@@ -214,9 +222,9 @@ class DiffuserActor(nn.Module):
         vcfg = self.vae.cfg
         sched, scale = inference_scheduler(self.latent_scheduler, sampler)
         sched.set_timesteps(steps or self.cfg.inference_steps)
-        z = torch.randn((b, vcfg.latent_tokens, vcfg.latent_dim), generator=generator) * scale
+        z = seeded_randn((b, vcfg.latent_tokens, vcfg.latent_dim), generator, self.pos_lo) * scale
         for t in sched.timesteps:
-            tt = torch.full((b,), int(t), dtype=torch.long)
+            tt = torch.full((b,), int(t), dtype=torch.long, device=z.device)
             eps, _, _ = self.denoiser(z, tt, ctx, lang, mask)
             z = sched.step(eps, int(t), z, generator)
             if trace is not None:
@@ -235,14 +243,15 @@ class DiffuserActor(nn.Module):
 
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         with atomic_path(path / "model.safetensors", ".safetensors") as tmp:
             save_file(state, str(tmp), metadata={"format": "pt", "el3dd": "DiffuserActor"})
         with atomic_path(path / "config.json") as tmp:
             tmp.write_text(json.dumps({"architecture": "DiffuserActor", **self.cfg.to_dict()}, indent=2) + "\n")
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, expect: PolicyConfig | None = None) -> "DiffuserActor":
+    def from_pretrained(cls, path: str | Path, expect: PolicyConfig | None = None,
+                        device: str | torch.device = "cpu") -> "DiffuserActor":
         """Load weights and config; safetensors only, so loading never executes code from the file."""
         from safetensors import SafetensorError
         from safetensors.torch import load_file
@@ -275,7 +284,7 @@ class DiffuserActor(nn.Module):
             raise CheckpointError(f"{weights}: does not fit the architecture in config.json (missing {missing[:3]}, "
                                   f"unexpected {unexpected[:3]}, wrong shapes {wrong[:3]})")
         model.load_state_dict(state, strict=True)
-        return model.eval()
+        return model.to(device).eval()
 
 
 def medoid_pick(xyz: torch.Tensor, k: int) -> torch.Tensor:
@@ -283,7 +292,7 @@ def medoid_pick(xyz: torch.Tensor, k: int) -> torch.Tensor:
     medoid: the candidate with the smallest summed mean-pose distance to the other K - 1."""
     groups = xyz.view(-1, k, *xyz.shape[1:])
     cost = (groups[:, :, None] - groups[:, None]).norm(dim=-1).mean(-1).sum(-1)  # (B, K)
-    return torch.arange(groups.shape[0]) * k + cost.argmin(1)
+    return torch.arange(groups.shape[0], device=xyz.device) * k + cost.argmin(1)
 
 
 def repeat_batch(x, k: int):

@@ -33,7 +33,7 @@ def _optimizer_tensors(opt: torch.optim.Optimizer, names: dict[int, str]) -> tup
         name = names[pid]
         for k, v in st.items():
             if torch.is_tensor(v):
-                tensors[f"{name}::{k}"] = v.detach().contiguous().clone()
+                tensors[f"{name}::{k}"] = v.detach().cpu().contiguous().clone()
             else:
                 scalars[f"{name}::{k}"] = v
     return tensors, {"scalars": scalars, "param_groups": state["param_groups"]}
@@ -51,7 +51,7 @@ def save_checkpoint(run: Path, step: int, model: torch.nn.Module, opt: torch.opt
     tensors, meta = _optimizer_tensors(opt, names)
     save_file(tensors, str(tmp / "optimizer.safetensors"))
     if ema is not None:
-        save_file({k: v.contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+        save_file({k: v.detach().cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
     (tmp / "trainer_state.json").write_text(json.dumps({**trainer_state, "optimizer": meta, "step": step}, indent=2))
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)

@@ -22,6 +22,7 @@ import torch
 
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.dataset import INSTRUCTIONS, OBSERVATIONS, DatasetConfig, EpisodeDataset
+from el3dd_core.devices import check_device_name, resolve_device, to_device
 from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
 from el3dd_core.policy.configuration import PolicyConfig, preset
@@ -68,6 +69,9 @@ class TrainConfig:
         2-core CPU with a cold cache, 10-20 s from inductor's on-disk cache; ``max_minutes`` counts it.
         The loss matches eager to float rounding, not bit for bit, so a run resumed in another mode
         continues on weights within rounding of the uninterrupted run's.
+    device: "auto", "cpu", "cuda" or "cuda:N" (``el3dd_core.devices``): where the model, the batches and
+        the optimizer live. The samples are read and the noise drawn on the CPU either way, so a seed
+        draws the same batches and noises on every device; a run may resume on another device.
     """
 
     preset: str = "desk-cpu"
@@ -95,8 +99,10 @@ class TrainConfig:
     instructions: str = "recorded"
     noise_draws: int = 1
     compile: str = "eager"
+    device: str = "auto"
 
     def __post_init__(self):
+        check_device_name(self.device)
         if self.compile not in COMPILE_MODES:
             raise ValueError(f"compile must be one of {', '.join(map(repr, COMPILE_MODES))}, got {self.compile!r}")
         if self.noise_draws < 1:
@@ -178,12 +184,14 @@ def split_files(files: list[str], val_fraction: float) -> tuple[list[str], list[
     return [f for f in files if f not in val], val
 
 
-def _dist() -> tuple[int, int]:
+def _dist(device: torch.device) -> tuple[int, int]:
+    """(rank, world size) under torchrun, else (0, 1). NCCL for GPUs, gloo for CPU processes: the
+    backend follows the device the run computes on, not whether the machine has a GPU."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         import torch.distributed as dist
 
         if not dist.is_initialized():
-            dist.init_process_group("gloo" if not torch.cuda.is_available() else "nccl")
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
 
@@ -216,11 +224,12 @@ def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, se
     if len(ds) == 0:
         return {}
     idx = np.random.default_rng(seed).permutation(len(ds))[:n]
-    batch = _collate(ds, idx)
+    batch = to_device(_collate(ds, idx), model.device)
     model.eval()
     inputs = model.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch[text_key], batch.get(f"{text_key}_mask"),
                                   batch.get("rgb"), batch.get("features"), batch[sbert_key] if sbert_key else None)
-    pred = model.sample(inputs, torch.Generator().manual_seed(seed))
+    pred = to_device(model.sample(inputs, torch.Generator().manual_seed(seed)), torch.device("cpu"))
+    batch = to_device(batch, torch.device("cpu"))
     model.train()
     pos_mm = (pred["xyz"] - batch["trajectory"][..., :3]).norm(dim=-1).mean().item() * 1000
     rot = rotation_angle_deg(sixd_to_matrix(pred["rotation_6d"].double()).numpy(),
@@ -252,7 +261,10 @@ def started_options(path: Path) -> dict:
 def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = False,
           on_step: Callable[[int, dict], None] | None = None, policy_config: PolicyConfig | None = None) -> dict:
     data, run = Path(data), Path(run)
-    rank, world = _dist()
+    device = resolve_device(cfg.device)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    rank, world = _dist(device)
     if cfg.batch_size % world:
         raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
     meta_path = data / "meta.json"
@@ -319,6 +331,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     model = DiffuserActor(pcfg)
     if vae is not None:
         model.vae.load_state_dict(vae.state_dict())
+    model.to(device)
     trunk = getattr(model.encoder, "trunk", None)
     if cfg.feature_cache and (trunk is None or trunk.backbone_id != cfg.feature_cache):
         raise ValueError(f"{data}: the feature cache {cfg.feature_cache!r} is not of this policy's frozen backbone "
@@ -351,7 +364,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)
         load_optimizer(opt, model, ckpt)
         if ema is not None and (ckpt / "ema.safetensors").exists():
-            saved_ema = load_file(str(ckpt / "ema.safetensors"))
+            saved_ema = load_file(str(ckpt / "ema.safetensors"), device=str(device))
             if saved_ema.keys() != ema.keys():
                 raise ValueError(f"{ckpt / 'ema.safetensors'}: its tensors are not this policy's trainable weights "
                                  f"({len(saved_ema)} saved, {len(ema)} trainable); resume with the options it was started with")
@@ -363,7 +376,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         write_json(run_cfg_path, {"train": asdict(cfg), "data": str(data.resolve()), "text_embedding": text})
     net = model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model)
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     if cfg.compile == "compiled":  # validation and the saved policy use ``model`` itself, uncompiled
         if world > 1:  # one graph, the all-reduce after it: dynamo's per-bucket graph splitting made a
             # compiled step of two CPU processes cost twice one process's (docs/benchmarks.md, session 30)
@@ -388,7 +401,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     def out_of_time() -> bool:
         if deadline is None:
             return False
-        late = torch.tensor([float(time.monotonic() >= deadline)])
+        late = torch.tensor([float(time.monotonic() >= deadline)], device=device)  # NCCL reduces GPU tensors only
         if world > 1:  # every rank stops at the same step
             import torch.distributed as dist
 
@@ -402,8 +415,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g, cfg.noise_draws)
             sl, nsl = rank_slices(rank, per_rank, cfg.noise_draws)
             train_ds.augment_round = step
-            batch = _collate(train_ds, idx[sl])
-            out = net(batch, text_key, (t[nsl], e_pos[nsl], e_rot[nsl]), sbert_key)
+            batch = to_device(_collate(train_ds, idx[sl]), device)
+            out = net(batch, text_key, to_device((t[nsl], e_pos[nsl], e_rot[nsl]), device), sbert_key)
             opt.zero_grad(set_to_none=True)
             out["loss"].backward()
             for group in opt.param_groups:
@@ -438,4 +451,4 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
                         p.copy_(ema[n])
             averaged.save_pretrained(run / "final_ema")
             write_json(run / "final_ema" / "processor.json", processor)
-    return {"step": step, "history": history, "run": str(run)}
+    return {"step": step, "history": history, "run": str(run), "device": str(device)}

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from el3dd_core.devices import seeded_randn
 from el3dd_core.vae.configuration import VAEConfig
 
 
@@ -60,7 +61,7 @@ class TrajectoryVAE(nn.Module):
 
     def loss(self, trajectory, gripper_open, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         mean, logvar = self.encode(trajectory, gripper_open)
-        eps = torch.randn(mean.shape, generator=generator)
+        eps = seeded_randn(mean.shape, generator, mean)
         z = mean + torch.exp(0.5 * logvar) * eps
         rec = self.decode(z)
         span = (self.pos_hi - self.pos_lo) / 2
@@ -80,7 +81,7 @@ class TrajectoryVAE(nn.Module):
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         with atomic_path(path / "model.safetensors", ".safetensors") as tmp:
-            save_file({k: v.detach().contiguous() for k, v in self.state_dict().items()}, str(tmp),
+            save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, str(tmp),
                       metadata={"format": "pt", "el3dd": "TrajectoryVAE"})
         with atomic_path(path / "config.json") as tmp:
             tmp.write_text(json.dumps({"architecture": "TrajectoryVAE", **self.cfg.to_dict()}, indent=2) + "\n")
