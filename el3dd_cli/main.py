@@ -308,6 +308,7 @@ def train_vae(
     observations: str = typer.Option("keyposes", "--observations",
                                      help="Whose trajectories: keyposes (interval starts), frames or mixed, as the "
                                           "policy's train-ldm --observations."),
+    device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
     """Train the trajectory VAE (19 poses + gripper states <-> latent) that latent diffusion runs in."""
@@ -317,7 +318,7 @@ def train_vae(
 
     try:
         cfg = VAETrainConfig(steps=steps, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every,
-                             val_every=val_every, seed=seed, observations=observations)
+                             val_every=val_every, seed=seed, observations=observations, device=device)
         vcfg = VAEConfig(latent_tokens=latent_tokens, latent_dim=latent_dim, width=width, num_layers=layers, kl_weight=kl_weight)
     except ValueError as e:
         fail(str(e))
@@ -335,7 +336,7 @@ def train_vae(
     v = result["validation"]
     val = (f"held-out reconstruction {v['val_pos_mm']:.2f} mm, {v['val_rot_deg']:.2f} deg, gripper {100 * v['val_gripper_acc']:.2f}%"
            if v else "no held-out episodes")
-    console.print(f"trained {result['step']} steps, {val}, latent scale {result['scale_factor']:.3f} -> {out / 'final'}",
+    console.print(f"trained {result['step']} steps on {result['device']}, {val}, latent scale {result['scale_factor']:.3f} -> {out / 'final'}",
                   soft_wrap=True)
 
 

@@ -138,3 +138,33 @@ def test_gpu_policy_plans_as_the_cpu_policy(tiny_policy):
              for d in ("cpu", "cuda")}
     for k in ("xyz", "euler"):
         assert abs(plans["cpu"][k] - plans["cuda"][k]).max() < 1e-3, k
+
+
+def _vae_run(desk_h5, out, device):
+    from el3dd_core.training.train_vae import VAETrainConfig, train_vae
+    from el3dd_core.vae.configuration import VAEConfig
+
+    logs = []
+    res = train_vae(desk_h5, out, VAETrainConfig(steps=3, batch_size=8, val_every=3, checkpoint_every=0, device=device),
+                    VAEConfig(width=32, num_layers=1), on_step=lambda s, log: logs.append(log))
+    return res, logs
+
+
+def test_train_vae_reports_its_device(desk_h5, tmp_path):
+    res, _ = _vae_run(desk_h5, tmp_path / "v", "cpu")
+    assert res["device"] == "cpu"
+
+
+@no_gpu
+def test_train_vae_on_a_missing_gpu_is_one_line_and_writes_nothing(desk_h5, tmp_path):
+    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "v"), "--steps", "1", "--device", "cuda:0"])
+    assert res.exit_code == 1 and "sees no CUDA GPU" in res.output and "Traceback" not in res.output, res.output
+    assert not (tmp_path / "v").exists()
+
+
+@gpu
+def test_gpu_vae_trains_as_on_the_cpu(desk_h5, tmp_path):
+    (a, la), (b, lb) = _vae_run(desk_h5, tmp_path / "c", "cpu"), _vae_run(desk_h5, tmp_path / "g", "cuda")
+    for x, y in zip(la, lb):
+        assert y["loss"] == pytest.approx(x["loss"], rel=1e-3, abs=1e-5)
+    assert b["scale_factor"] == pytest.approx(a["scale_factor"], rel=1e-3)

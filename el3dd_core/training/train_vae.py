@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from el3dd_core.data.calvin_split import DataError
+from el3dd_core.devices import check_device_name, resolve_device
 from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
 from el3dd_core.training.checkpoint import load_optimizer, make_optimizer, resume_point, save_checkpoint
@@ -35,7 +36,8 @@ from el3dd_core.vae.modeling import TrajectoryVAE
 @dataclass
 class VAETrainConfig:
     """AdamW with a cosine decay of the learning rate from ``lr`` to 0 over ``steps`` (computed
-    from the step index, so resuming continues the same schedule)."""
+    from the step index, so resuming continues the same schedule). ``device``: as train-ldm's
+    (``el3dd_core.devices``); the batches and the noise are drawn on the CPU and moved."""
 
     steps: int = 4000
     batch_size: int = 64
@@ -46,8 +48,10 @@ class VAETrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     observations: str = "keyposes"  # whose trajectories: the policy's --observations (data.dataset)
+    device: str = "auto"
 
     def __post_init__(self):
+        check_device_name(self.device)
         from el3dd_core.data.dataset import OBSERVATIONS
 
         if self.steps < 1 or self.batch_size < 1:
@@ -118,8 +122,9 @@ def reconstruction_errors(vae: TrajectoryVAE, traj: torch.Tensor, opn: torch.Ten
     if len(traj) == 0:
         return {}
     vae.eval()
-    mean, _ = vae.encode(traj, opn)
-    rec = vae.decode(mean)
+    mean, _ = vae.encode(traj.to(vae.pos_lo.device), opn.to(vae.pos_lo.device))
+    rec = {k: v.cpu() for k, v in vae.decode(mean).items()}
+    traj, opn = traj.cpu(), opn.cpu()
     vae.train()
     pos = (rec["xyz"] - traj[..., :3]).norm(dim=-1)
     rot = rotation_angle_deg(sixd_to_matrix(rec["rotation_6d"].double()).numpy(), sixd_to_matrix(traj[..., 3:].double()).numpy())
@@ -131,6 +136,7 @@ def reconstruction_errors(vae: TrajectoryVAE, traj: torch.Tensor, opn: torch.Ten
 def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config: VAEConfig | None = None,
               resume: bool = False, on_step: Callable[[int, dict], None] | None = None) -> dict:
     data, run = Path(data), Path(run)
+    device = resolve_device(cfg.device)
     meta_path = data / "meta.json"
     if not meta_path.exists():
         raise DataError(f"{data}: not a preprocessed el3dd dataset (no meta.json); run el3dd preprocess first")
@@ -151,7 +157,8 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
         saved.pop("architecture")
         vcfg = VAEConfig.from_dict(saved)
     torch.manual_seed(cfg.seed)
-    vae = TrajectoryVAE(vcfg)
+    vae = TrajectoryVAE(vcfg).to(device)
+    traj, opn = traj.to(device), opn.to(device)
     opt = make_optimizer(vae.parameters(), cfg.lr, cfg.weight_decay)
     start, history = 0, []
     if ckpt is not None:
@@ -174,6 +181,7 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
         while step < cfg.steps:
             g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             idx = torch.randint(0, len(traj), (cfg.batch_size,), generator=g)
+            idx = idx.to(device)
             out = vae.loss(traj[idx], opn[idx], g)
             for group in opt.param_groups:
                 group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
@@ -199,9 +207,11 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
         vae.cfg.scale_factor = float(1.0 / mean.std().clamp_min(1e-6))
     vae.save_pretrained(run / "final")
     final = reconstruction_errors(vae, val_traj, val_open)
-    metrics = {"step": step, "observations": cfg.observations, "validation": final, "train_samples": len(traj),
+    metrics = {"step": step, "observations": cfg.observations, "device": str(device), "validation": final,
+               "train_samples": len(traj),
                "val_samples": len(val_traj), "scale_factor": vae.cfg.scale_factor}
     if cfg.observations != "keyposes":  # the interval starts on their own: where the policy is queried
         metrics["validation_interval_starts"] = reconstruction_errors(vae, *load_targets(data, val_files))
     write_json(run / "final" / "metrics.json", metrics)
-    return {"step": step, "history": history, "validation": final, "run": str(run), "scale_factor": vae.cfg.scale_factor}
+    return {"step": step, "history": history, "validation": final, "run": str(run), "scale_factor": vae.cfg.scale_factor,
+            "device": str(device)}
