@@ -29,6 +29,8 @@ def machine() -> dict:
         import torch
 
         info["torch"] = torch.__version__
+        if torch.cuda.is_available():  # train-ldm and evaluate compute there by default (--device auto)
+            info["gpus"] = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
     except ImportError:
         pass
     return info
