@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Callable
 
 from el3dd_core.evaluation.results import ChainLog, chains_file, check_config, summarize
+from el3dd_core.evaluation.agents import REFERENCE_AGENTS
 from el3dd_core.io import write_json
 
 
@@ -110,9 +111,9 @@ class EvalConfig:
         from el3dd_core.devices import resolve_device
 
         d.pop("device")  # the reference agents compute nothing on it
-        if self.policy not in ("expert", "random", "zero") and resolve_device(self.device).type != "cpu":
+        if self.policy not in REFERENCE_AGENTS and resolve_device(self.device).type != "cpu":
             d["device"] = resolve_device(self.device).type
-        d["policy"] = str(Path(self.policy).resolve()) if self.policy not in ("expert", "random", "zero") else self.policy
+        d["policy"] = str(Path(self.policy).resolve()) if self.policy not in REFERENCE_AGENTS else self.policy
         return d
 
 
@@ -185,7 +186,7 @@ def check_agent(cfg: EvalConfig) -> None:
         from el3dd_core.evaluation.calvin_adapter import require_calvin_env
 
         require_calvin_env()
-    if cfg.policy not in ("expert", "random", "zero"):
+    if cfg.policy not in REFERENCE_AGENTS:
         from el3dd_core.devices import resolve_device
         from el3dd_core.evaluation.agents import PolicyAgent
 
@@ -257,7 +258,7 @@ def _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chai
     from el3dd_core.devices import resolve_device
 
     # CUDA cannot be initialised again in a forked child: GPU workers start fresh interpreters
-    learned = cfg.policy not in ("expert", "random", "zero")
+    learned = cfg.policy not in REFERENCE_AGENTS
     context = mp.get_context("spawn") if learned and resolve_device(cfg.device).type == "cuda" else None
 
     def finish(result: dict) -> None:
