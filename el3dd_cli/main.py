@@ -340,6 +340,22 @@ def train_vae(
                   soft_wrap=True)
 
 
+@app.command("export-policy")
+def export_policy(
+    checkpoint: Path = typer.Argument(..., help="A train-ldm checkpoint (RUN/checkpoints/step_N), or a run folder (its latest)."),
+    out: Path = typer.Option(..., "--out", help="The policy folder to write (must not exist)."),
+    weights: str = typer.Option("ema", "--weights", help="ema (the weights' moving average, as final_ema) or last (as final)."),
+) -> None:
+    """A checkpoint's weights as a policy folder for evaluate and visualize --policy."""
+    from el3dd_core.training.export_policy import ExportError, export_policy as run_export
+
+    try:
+        info = run_export(checkpoint, out, weights)
+    except ExportError as e:
+        fail(str(e))
+    console.print(f"exported the {info['weights']} weights of step {info['step']} ({info['checkpoint']}) -> {out}", soft_wrap=True)
+
+
 from el3dd_cli.evaluate import evaluate, merge_eval  # noqa: E402  (commands register below)
 from el3dd_cli.demo import demo  # noqa: E402
 from el3dd_cli.visualize import visualize  # noqa: E402

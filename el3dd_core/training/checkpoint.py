@@ -40,7 +40,9 @@ def _optimizer_tensors(opt: torch.optim.Optimizer, names: dict[int, str]) -> tup
 
 
 def save_checkpoint(run: Path, step: int, model: torch.nn.Module, opt: torch.optim.Optimizer,
-                    ema: dict[str, torch.Tensor] | None, trainer_state: dict) -> Path:
+                    ema: dict[str, torch.Tensor] | None, trainer_state: dict, processor: dict | None = None) -> Path:
+    """``processor``: a policy's processor.json, kept in the checkpoint so that ``el3dd export-policy`` can
+    make it a loadable policy before the run has finished."""
     ckdir = run / "checkpoints"
     ckdir.mkdir(parents=True, exist_ok=True)
     final = ckdir / f"step_{step:08d}"
@@ -52,6 +54,8 @@ def save_checkpoint(run: Path, step: int, model: torch.nn.Module, opt: torch.opt
     save_file(tensors, str(tmp / "optimizer.safetensors"))
     if ema is not None:
         save_file({k: v.detach().cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+    if processor is not None:
+        (tmp / "processor.json").write_text(json.dumps(processor, indent=2, sort_keys=True) + "\n")
     (tmp / "trainer_state.json").write_text(json.dumps({**trainer_state, "optimizer": meta, "step": step}, indent=2))
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)

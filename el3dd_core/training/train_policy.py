@@ -392,7 +392,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
 
     def checkpoint(step: int) -> None:
         if rank == 0:
-            save_checkpoint(run, step, model, opt, ema, {"history": history, "world_size": world})
+            save_checkpoint(run, step, model, opt, ema, {"history": history, "world_size": world}, processor)
 
     step = start
     model.train()
