@@ -81,7 +81,12 @@ def test_refusals(ema_run, tiny_policy, tmp_path):
     (old / "step_00000002" / "processor.json").unlink()
     with pytest.raises(ExportError, match="has no processor.json"):
         export_policy(old / "step_00000002", tmp_path / "d")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["old", "taken"]  # nothing half-written
+    broken = tmp_path / "broken" / "checkpoints"
+    shutil.copytree(ema_run / "checkpoints" / "step_00000002", broken / "step_00000002")
+    (broken / "step_00000002" / "trainer_state.json").write_text("{not json")
+    with pytest.raises(ExportError, match="trainer_state.json: not a trainer state"):
+        export_policy(broken / "step_00000002", tmp_path / "e")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken", "old", "taken"]  # nothing half-written
 
 
 def test_cli_exports_and_reports_bad_input_in_one_line(ema_run, tmp_path):

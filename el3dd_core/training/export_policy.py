@@ -91,7 +91,10 @@ def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema")
         with torch.no_grad():
             for k, v in ema.items():
                 params[k].copy_(v)
-    step = json.loads((ckpt / "trainer_state.json").read_text()).get("step")
+    try:
+        step = json.loads((ckpt / "trainer_state.json").read_text()).get("step")
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise ExportError(f"{ckpt / 'trainer_state.json'}: not a trainer state ({e})") from None
     tmp = out.with_name(f".{out.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
