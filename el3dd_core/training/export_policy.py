@@ -57,9 +57,22 @@ def find_processor(ckpt: Path) -> dict:
                       "el3dd export-policy existed get it when their run finishes (resume it with train-ldm --resume)")
 
 
+def load_ema_into(model, ema: dict) -> list[str]:
+    """Copy the moving average's values onto ``model``'s parameters of the same names, as train-ldm does for
+    ``final_ema``; -> the names that fit no parameter (nothing is copied then)."""
+    import torch
+
+    params = dict(model.named_parameters())
+    wrong = sorted(k for k, v in ema.items() if k not in params or params[k].shape != v.shape)
+    if not wrong:
+        with torch.no_grad():
+            for k, v in ema.items():
+                params[k].copy_(v)
+    return wrong
+
+
 def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema") -> dict:
     """Write ``out`` from ``checkpoint`` (a step folder or a run, its latest); -> what ``export.json`` says."""
-    import torch
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -73,6 +86,10 @@ def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema")
         raise ExportError(f"{out}: already exists; choose another --out")
     processor = find_processor(ckpt)
     try:
+        step = json.loads((ckpt / "trainer_state.json").read_text()).get("step")
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise ExportError(f"{ckpt / 'trainer_state.json'}: not a trainer state ({e})") from None
+    try:
         model = DiffuserActor.from_pretrained(ckpt)
     except CheckpointError as e:
         raise ExportError(str(e)) from None
@@ -84,17 +101,9 @@ def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema")
             ema = load_file(str(ema_file))
         except (SafetensorError, OSError) as e:
             raise ExportError(f"{ema_file}: cannot be read ({e})") from None
-        params = dict(model.named_parameters())
-        wrong = sorted(k for k, v in ema.items() if k not in params or params[k].shape != v.shape)
+        wrong = load_ema_into(model, ema)
         if wrong:
             raise ExportError(f"{ema_file}: does not fit the checkpoint's model (unknown or misshapen: {wrong[:3]})")
-        with torch.no_grad():
-            for k, v in ema.items():
-                params[k].copy_(v)
-    try:
-        step = json.loads((ckpt / "trainer_state.json").read_text()).get("step")
-    except (json.JSONDecodeError, AttributeError) as e:
-        raise ExportError(f"{ckpt / 'trainer_state.json'}: not a trainer state ({e})") from None
     tmp = out.with_name(f".{out.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     try:

@@ -444,11 +444,12 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         if ema is not None:  # the EMA weights as a second, directly loadable policy
             from copy import deepcopy
 
+            from el3dd_core.training.export_policy import load_ema_into
+
             averaged = deepcopy(model)
-            with torch.no_grad():
-                for n, p in averaged.named_parameters():
-                    if n in ema:
-                        p.copy_(ema[n])
+            unfit = load_ema_into(averaged, ema)  # its keys were checked against the model when the run started or resumed
+            if unfit:
+                raise RuntimeError(f"the EMA holds tensors the model has not: {unfit[:3]}")
             averaged.save_pretrained(run / "final_ema")
             write_json(run / "final_ema" / "processor.json", processor)
     return {"step": step, "history": history, "run": str(run), "device": str(device)}
