@@ -43,6 +43,17 @@ def results_table(summary: dict) -> Table:
     return table
 
 
+def numerics_note(summary: dict) -> str | None:
+    """A line when the chains ran in more than one numerics context (a resume or merge across machines)."""
+    contexts = summary.get("numerics", {})
+    if len(contexts) < 2:
+        return None
+    parts = ", ".join(f"{k} ({c['chains']} chains{': ' + c['cpu'] if 'cpu' in c else ''}, "
+                      f"{c.get('threads', '?')} threads)" for k, c in contexts.items())
+    return (f"note: these chains ran in {len(contexts)} numerics contexts: {parts}. A learned policy's chains repeat "
+            "bit for bit only in one context (CPU instructions, torch build, threads per worker); see results.json.")
+
+
 def task_table(summary: dict) -> Table:
     table = Table(title="per task")
     table.add_column("task")
@@ -73,7 +84,8 @@ def evaluate(
     inference: str = typer.Option("eager", "--inference",
                                   help="eager, or compiled (torch.compile the denoiser: ~30 s per worker, then 1.25-1.4x faster steps)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", help="Seed of the policy's sampling noise: chain i's subtask k draws from "
+                                               "(seed, i, k). The chains and their start states stay CALVIN's."),
     shard: str = typer.Option(None, "--shard", help="i/n: evaluate every n-th chain from i (default under torchrun: RANK/WORLD_SIZE)."),
     record: str = typer.Option("", "--record", help="Comma list of chain indices to record for el3dd visualize."),
     out: Path = typer.Option(None, "--out", help="Results folder (default: POLICY/eval-ENV, or eval/POLICY-ENV)."),
@@ -113,6 +125,8 @@ def evaluate(
         summary = run_stage(progress, lambda: run_evaluate(cfg, out, workers=workers, on_chain=on_chain, on_start=on_start),
                             (ValueError, EnvError, AgentError, ResultsError), "chains", out)
     console.print(results_table(summary))
+    if note := numerics_note(summary):
+        console.print(note, highlight=False, soft_wrap=True)
     if per_task:
         console.print(task_table(summary))
     i, n = cfg.shard
@@ -134,4 +148,6 @@ def merge_eval(
     except ResultsError as e:
         fail(str(e))
     console.print(results_table(summary))
+    if note := numerics_note(summary):
+        console.print(note, highlight=False, soft_wrap=True)
     console.print(f"merged {summary['chains']} chains -> {out / 'results.json'}")

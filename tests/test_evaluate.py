@@ -20,7 +20,9 @@ from el3dd_core.tasks.symbolic import evaluation_chains
 
 
 def _strip(records):
-    return [{k: v for k, v in r.items() if k != "seconds"} for r in records]
+    """A chain's outcome: without its time, nor the id of the numerics context it ran in (the thread
+    count, which the worker count sets, is part of it; a reference agent's chains do not depend on it)."""
+    return [{k: v for k, v in r.items() if k not in ("seconds", "numerics")} for r in records]
 
 
 @pytest.fixture(autouse=True)
@@ -294,3 +296,31 @@ def test_workers_never_oversubscribe_the_threads_they_were_given():
         assert worker_threads(2) == max(1, (os.cpu_count() or 1) // 2)
     finally:
         torch.set_num_threads(before)
+
+
+def test_chains_are_stamped_with_the_numerics_context_and_merges_keep_every_context(tmp_path, monkeypatch):
+    """Session 41: a learned policy's chains change course with the CPU's vector kernels and threads, so each
+    chain says where it ran, and a folder resumed or merged across machines lists every context."""
+    from el3dd_cli.evaluate import numerics_note
+
+    base = dict(policy="random", chains=4, step_budget=5)
+    s = evaluate(EvalConfig(**base, shard=(0, 2)), tmp_path / "s0")
+    (only,) = s["numerics"]
+    ctx = json.loads((tmp_path / "s0" / "numerics.json").read_text())[only]
+    assert s["numerics"][only]["chains"] == 2 and ctx["torch"] and "threads" in ctx and "cpu_capability" in ctx
+    assert {r["numerics"] for r in read_chains(tmp_path / "s0" / "chains-0-of-2.jsonl")} == {only}
+    assert numerics_note(s) is None
+    monkeypatch.setenv("MKL_CBWR", "AVX2")  # another machine's kernels, as far as the record goes
+    evaluate(EvalConfig(**base, shard=(1, 2)), tmp_path / "s1")
+    merged = merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "m")
+    assert len(merged["numerics"]) == 2 and sorted(c["chains"] for c in merged["numerics"].values()) == [2, 2]
+    other = next(c for k, c in merged["numerics"].items() if k != only)
+    assert other["kernel_variables"] == {"MKL_CBWR": "AVX2"}
+    assert set(json.loads((tmp_path / "m" / "numerics.json").read_text())) == set(merged["numerics"])
+    assert "2 numerics contexts" in numerics_note(merged)
+    log = tmp_path / "s0" / "chains-0-of-2.jsonl"  # a log from before the stamp
+    log.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "numerics"}) + "\n" for r in read_chains(log)))
+    assert merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "m2")["numerics"]["unrecorded"] == {"chains": 2}
+    (tmp_path / "s1" / "numerics.json").write_text("[1, 2")
+    with pytest.raises(ResultsError, match="numerics.json: not JSON"):
+        merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "m3")

@@ -60,8 +60,40 @@ class ChainLog:
         self.done[record["index"]] = record
 
 
-def summarize(records: list[dict], config: dict) -> dict:
-    """CALVIN's numbers: success rate of 1..5 subtasks in a row, average length, per-task counts."""
+def write_context(out: Path, context: dict) -> None:
+    """Add a numerics context (``el3dd_core.numerics``) to ``out/numerics.json``: id -> what it stands for."""
+    contexts = read_contexts(out)
+    contexts[context["id"]] = {k: v for k, v in context.items() if k != "id"}
+    write_json(Path(out) / "numerics.json", contexts)
+
+
+def read_contexts(folder: Path) -> dict[str, dict]:
+    """``folder/numerics.json`` (empty for folders from before it); a broken one is an error, not ignored."""
+    path = Path(folder) / "numerics.json"
+    if not path.exists():
+        return {}
+    try:
+        contexts = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ResultsError(f"{path}: not JSON ({e.msg})") from None
+    if not isinstance(contexts, dict) or not all(isinstance(v, dict) for v in contexts.values()):
+        raise ResultsError(f"{path}: not a map of numerics context ids to contexts")
+    return contexts
+
+
+def numerics_summary(records: list[dict], contexts: dict[str, dict]) -> dict[str, dict]:
+    """Which contexts the chains ran in and how many each; chains of logs from before the stamp
+    count under "unrecorded"."""
+    counts: dict[str, int] = {}
+    for r in records:
+        key = r.get("numerics") or "unrecorded"
+        counts[key] = counts.get(key, 0) + 1
+    return {k: {**contexts.get(k, {}), "chains": c} for k, c in sorted(counts.items())}
+
+
+def summarize(records: list[dict], config: dict, contexts: dict[str, dict] | None = None) -> dict:
+    """CALVIN's numbers: success rate of 1..5 subtasks in a row, average length, per-task counts,
+    and the numerics contexts the chains ran in."""
     n = len(records)
     lengths = [r["success"] for r in records]
     per_task = {t: {"success": 0, "total": 0} for t in TASK_NAMES}
@@ -77,6 +109,7 @@ def summarize(records: list[dict], config: dict) -> dict:
         "errors": sum(r.get("error") is not None for r in records),
         "env_steps": sum(r.get("env_steps", 0) for r in records),
         "chain_seconds": sum(r.get("seconds", 0.0) for r in records),
+        "numerics": numerics_summary(records, contexts or {}),
         "config": config,
     }
 
@@ -113,9 +146,10 @@ def read_evaluation(folder: Path) -> tuple[dict, dict[int, dict]]:
 
 def merge(dirs: list[Path], out: Path) -> dict:
     """Merge the shard logs of one evaluation (any number of folders) into ``out/results.json``."""
-    configs, records = [], {}
+    configs, records, contexts = [], {}, {}
     for d in dirs:
         cfg, found = read_evaluation(d)
+        contexts.update(read_contexts(d))
         configs.append((Path(d), cfg))
         for i, r in found.items():
             records.setdefault(i, r)
@@ -129,6 +163,8 @@ def merge(dirs: list[Path], out: Path) -> dict:
     if missing:
         raise ResultsError(f"{len(missing)} of {base['chains']} chains have no result yet (first: {missing[0]}); "
                            "finish every shard before merging")
-    summary = summarize([records[i] for i in sorted(records)], base)
+    summary = summarize([records[i] for i in sorted(records)], base, contexts)
+    for context in contexts.items():
+        write_context(out, {"id": context[0], **context[1]})
     write_json(Path(out) / "results.json", summary)
     return summary

@@ -1,7 +1,11 @@
 """``el3dd evaluate``: CALVIN chains over W worker processes, sharded, resumable.
 
 Chain i always runs with the same seeds in a fresh (desk) world, so results do not depend on the
-worker count, the shard split or on resuming. Workers each own a simulator and a loaded agent;
+shard split, on the order chains run in or on resuming. A learned policy's chains do depend on the
+arithmetic's context, which a closed loop amplifies from the last bits: the CPU's vector instructions,
+the torch build and the threads per worker (``worker_threads``: the cores split over the workers, so
+``--workers`` changes it). Each chain is stamped with that context's id and ``numerics.json`` keeps
+what the ids stand for (``el3dd_core.numerics``). Workers each own a simulator and a loaded agent;
 a Python error inside a chain fails that chain with its reason, and a worker process that dies
 is replaced, its chain retried once and then marked failed.
 """
@@ -16,7 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
-from el3dd_core.evaluation.results import ChainLog, chains_file, check_config, summarize
+from el3dd_core.evaluation.results import ChainLog, chains_file, check_config, read_contexts, summarize, write_context
 from el3dd_core.evaluation.agents import REFERENCE_AGENTS
 from el3dd_core.io import write_json
 
@@ -223,6 +227,11 @@ def evaluate(cfg: EvalConfig, out: str | Path, workers: int = 1,
             on_chain(log.done[k], {"resumed": True})
     record_dir = out / "recordings"
     threads = worker_threads(workers)
+    context = _context(cfg, threads)
+    write_context(out, context)
+
+    def keep(result: dict) -> None:
+        log.append({**result, "numerics": context["id"]})
 
     def record_path(k: int) -> str | None:
         return str(record_dir / f"chain_{k:04d}.h5") if k in cfg.record else None
@@ -233,22 +242,32 @@ def evaluate(cfg: EvalConfig, out: str | Path, workers: int = 1,
             for k in todo:
                 state, chain = all_chains[k]
                 result = _run_one(k, state, chain, record_path(k))
-                log.append(result)
+                keep(result)
                 if on_chain is not None:
                     on_chain(result, {})
         finally:
             _WORKER["env"].close()
     else:
-        _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chain)
+        _run_pool(cfg, todo, all_chains, workers, threads, record_path, keep, on_chain)
 
-    summary = summarize([log.done[k] for k in mine if k in log.done], cfg.pinned() | {"shard": [i, n]})
+    summary = summarize([log.done[k] for k in mine if k in log.done], cfg.pinned() | {"shard": [i, n]},
+                        read_contexts(out))
     write_json(out / f"results-{i}-of-{n}.json", summary)
     if n == 1:
         write_json(out / "results.json", summary)
     return summary
 
 
-def _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chain) -> None:
+def _context(cfg: EvalConfig, threads: int) -> dict:
+    """The numerics context the workers compute in: they inherit this process's build and environment."""
+    from el3dd_core.devices import resolve_device
+    from el3dd_core.numerics import numerics_context
+
+    device = "cpu" if cfg.policy in REFERENCE_AGENTS else str(resolve_device(cfg.device))
+    return numerics_context(device, threads)
+
+
+def _run_pool(cfg, todo, all_chains, workers, threads, record_path, keep, on_chain) -> None:
     """Run ``todo`` over a process pool. When a worker process dies, the chains that were in
     flight are re-run one by one in a pool of their own: the one that kills its worker alone is
     marked failed, the innocent ones get their normal result."""
@@ -262,7 +281,7 @@ def _run_pool(cfg, todo, all_chains, workers, threads, record_path, log, on_chai
     context = mp.get_context("spawn") if learned and resolve_device(cfg.device).type == "cuda" else None
 
     def finish(result: dict) -> None:
-        log.append(result)
+        keep(result)
         if on_chain is not None:
             on_chain(result, {})
 
