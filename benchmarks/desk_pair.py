@@ -62,7 +62,17 @@ def side(config: dict, records: list[dict]) -> dict:
     return {"policy": config.get("policy"), "success": [round(x, 3) for x in s["success_rates"]],
             "avg_len": round(s["avg_len"], 3), "solved": sum(c["success"] for c in tasks.values()),
             "attempted": sum(c["total"] for c in tasks.values()), f"solved_after_{SLOW_STEPS}_steps": slow,
-            "tasks": {t: f"{c['success']}/{c['total']}" for t, c in sorted(tasks.items())}}
+            "tasks": {t: f"{c['success']}/{c['total']}" for t, c in sorted(tasks.items())},
+            "numerics": sorted({r.get("numerics") or "unrecorded" for r in records})}
+
+
+def same_course(ra: dict[int, dict], rb: dict[int, dict], common: list[int]) -> int | None:
+    """Chains whose subtasks both evaluations ended alike, step for step: all of them when the second repeats
+    the first (same policy, seed and numerics context). None when a side is a report (no subtask records)."""
+    course = lambda r: [(sub["task"], sub["success"], sub.get("steps")) for sub in r["subtasks"]]
+    if not any(r["subtasks"] for r in ra.values()) or not any(r["subtasks"] for r in rb.values()):
+        return None
+    return sum(course(ra[i]) == course(rb[i]) for i in common)
 
 
 def pair(a: tuple[dict, dict[int, dict]], b: tuple[dict, dict[int, dict]]) -> dict:
@@ -79,7 +89,7 @@ def pair(a: tuple[dict, dict[int, dict]], b: tuple[dict, dict[int, dict]]) -> di
     only_b = sum(y >= 1 > x for x, y in zip(sa, sb))
     return {"chains": len(common), "A": side(ca, [ra[i] for i in common]), "B": side(cb, [rb[i] for i in common]),
             "first_only_A": only_a, "first_only_B": only_b, "both": sum(x >= 1 and y >= 1 for x, y in zip(sa, sb)),
-            "exact_mcnemar_p": round(exact_mcnemar(only_a, only_b), 4)}
+            "exact_mcnemar_p": round(exact_mcnemar(only_a, only_b), 4), "same_course": same_course(ra, rb, common)}
 
 
 def main() -> None:

@@ -50,6 +50,31 @@ def chain_successes(folder: Path) -> list[int]:
     return [done[i] for i in sorted(done)]
 
 
+def eval_folder(work: Path, name: str, suffix: str, seed: int = 0) -> Path:
+    """Where policy ``name``'s evaluation with ``el3dd evaluate --seed SEED`` goes (seed 0: the folder of
+    reports from before --evaluations)."""
+    return work / f"eval-{name}{suffix}{f'-seed{seed}' if seed else ''}"
+
+
+def policy_row(folders: list[Path]) -> dict:
+    """One policy's report row from its evaluations with seeds 0..K-1. With K > 1 its numbers are their means
+    (what one 100-chain evaluation of this policy gives on average) and ``evaluations`` lists each; its
+    ``chain_successes`` stay seed 0's, which `desk_pair.py` pairs with other reports."""
+    rows = []
+    for seed, folder in enumerate(folders):
+        r = json.loads((folder / "results.json").read_text())
+        rows.append({"eval_seed": seed, "success_rates": [round(x, 3) for x in r["success_rates"]],
+                     "avg_len": round(r["avg_len"], 3), "chains": r["chains"], "errors": r["errors"],
+                     "chain_successes": chain_successes(folder), "exact": (r["success_rates"], r["avg_len"])})
+    if len(rows) == 1:
+        return {k: v for k, v in rows[0].items() if k not in ("eval_seed", "exact")}
+    k = len(rows)
+    rates = [round(sum(r["exact"][0][j] for r in rows) / k, 3) for j in range(len(rows[0]["exact"][0]))]
+    return {"success_rates": rates, "avg_len": round(sum(r["exact"][1] for r in rows) / k, 3), "chains": rows[0]["chains"],
+            "errors": sum(r["errors"] for r in rows), "chain_successes": rows[0]["chain_successes"],
+            "evaluations": [{key: v for key, v in r.items() if key != "exact"} for r in rows]}
+
+
 def launcher(processes: int) -> list[str]:
     """The el3dd command line, under torchrun (one machine, a free port) for more than one process."""
     if processes == 1:
@@ -109,6 +134,10 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=1,
                     help="Plans sampled per planning step, the medoid executed (el3dd evaluate --candidates); the "
                          "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
+    ap.add_argument("--evaluations", type=int, default=1,
+                    help="Evaluate each policy this many times, with el3dd evaluate --seed 0..K-1 (its sampling noise) on "
+                         "the same chains; the report's numbers are their means, each is listed. Why: one evaluation "
+                         "of a policy varied by about 0.2 avg len with the last bits of its arithmetic (session 41).")
     ap.add_argument("--plan-pace", type=float, default=None,
                     help="Both policies' plans executed at this many metres per env step (el3dd evaluate --plan-pace; "
                          "default: one pose per step, as 3DDA); their evaluations then go to WORK/eval-NAME-pM.")
@@ -156,6 +185,8 @@ def main() -> None:
     names = [n.strip() for n in args.policies.split(",") if n.strip()]
     if not names or any(n not in ("el3dd", "baseline") for n in names) or len(set(names)) != len(names):
         ap.error(f"--policies {args.policies!r}: give el3dd and/or baseline, each once")
+    if args.evaluations < 1:
+        ap.error(f"--evaluations {args.evaluations}: give 1 or more")
     if args.threads is not None and args.threads < 1:
         ap.error(f"--threads {args.threads}: give 1 or more")
     if args.processes < 1 or args.batch_size % args.processes:
@@ -184,9 +215,11 @@ def main() -> None:
         policy = w / name / ("final_ema" if args.ema else "final")
         if not policy.exists():
             raise SystemExit(f"{policy}: missing; {w / name} was trained with another --ema (use a fresh --work)")
-        _run_all([el3dd + ["evaluate", str(policy), "--chains", str(args.chains), "--workers", "2",
-                           "--candidates", str(args.candidates), "--out", str(w / f"eval-{name}{suffix}")] + pace],
-                 dict(os.environ))
+        for seed in range(args.evaluations):
+            _run_all([el3dd + ["evaluate", str(policy), "--chains", str(args.chains), "--workers", "2",
+                               "--candidates", str(args.candidates), "--seed", str(seed),
+                               "--out", str(eval_folder(w, name, suffix, seed))] + pace],
+                     dict(os.environ))
     bounds = args.bound_chains or args.chains
     refs = ["expert", "random"] if args.bounds == "run" else []
     for ref in refs:  # the bounds, one after the other, two workers each
@@ -206,15 +239,13 @@ def main() -> None:
               "fps_factor": args.fps_factor or preset("desk-cpu").fps_factor,
               "patch_inputs": args.patch_inputs or preset("desk-cpu").patch_inputs,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
-              "chains": args.chains, "bound_chains": bounds if refs else None,
+              "chains": args.chains, "evaluations": args.evaluations, "bound_chains": bounds if refs else None,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}
     data_meta = json.loads((args.data / "meta.json").read_text())
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]
     for name in names + refs:
-        folder = w / f"eval-{name}{suffix if name in ('el3dd', 'baseline') else ''}"
-        r = json.loads((folder / "results.json").read_text())
-        row = {"success_rates": [round(x, 3) for x in r["success_rates"]], "avg_len": round(r["avg_len"], 3),
-               "chains": r["chains"], "errors": r["errors"], "chain_successes": chain_successes(folder)}
+        learned = name in ("el3dd", "baseline")
+        row = policy_row([eval_folder(w, name, suffix if learned else "", seed) for seed in range(args.evaluations if learned else 1)])
         hist = w / name / "checkpoints" / "latest"
         if hist.exists():
             state = json.loads((w / name / "checkpoints" / hist.read_text().strip() / "trainer_state.json").read_text())

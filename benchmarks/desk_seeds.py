@@ -25,7 +25,8 @@ from report import emit
 
 TARGET = {"success_1": 0.60, "avg_len": 1.5}  # issue 7: over 100 chains after <= 60 min on 2 cores
 # What differs between hours of one recipe without changing the recipe.
-MEASURED = {"train_seed", "seconds", "policies", "machine", "met", "data", "data_segments", "data_frames", "vae"}
+MEASURED = {"train_seed", "seconds", "policies", "machine", "met", "data", "data_segments", "data_frames", "vae",
+            "evaluations"}  # how many evaluations a report's numbers average (desk_quality.py --evaluations)
 # Two-sided 95 % quantiles of Student's t, by degrees of freedom (seeds - 1).
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
         12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
@@ -41,7 +42,8 @@ def read(path: Path, policy: str) -> dict:
         report = json.loads(path.read_text())
         p = report["policies"][policy]
         return {"report": report, "train_seed": report["train_seed"], "success_rates": [float(x) for x in p["success_rates"]],
-                "avg_len": float(p["avg_len"]), "chains": int(p["chains"]), "train_steps": p.get("train_steps")}
+                "avg_len": float(p["avg_len"]), "chains": int(p["chains"]), "train_steps": p.get("train_steps"),
+                "evaluations": len(p.get("evaluations", [])) or 1}
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"{path}: not a desk_quality report with {policy}'s results ({e})") from None
 
@@ -78,6 +80,7 @@ def summarize_seeds(paths: list[Path], policy: str = "el3dd") -> dict:
     met = [r["success_rates"][0] >= TARGET["success_1"] and r["avg_len"] >= TARGET["avg_len"] for r in runs]
     return {"policy": policy, "seeds": len(runs), "target": TARGET,
             "runs": [{"report": str(p), "train_seed": r["train_seed"], "train_steps": r["train_steps"], "chains": r["chains"],
+                      "evaluations": r["evaluations"],
                       "success_rates": r["success_rates"], "avg_len": r["avg_len"], "met": m}
                      for p, r, m in zip(paths, runs, met)],
             "success_1": s1, "avg_len": al, "mean_success_rates": per_position,

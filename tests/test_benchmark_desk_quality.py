@@ -78,3 +78,30 @@ def test_processes_train_under_torchrun_and_must_divide_the_batch(tmp_path, monk
     r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(tmp_path / "none"), "--work", str(work),
                         "--processes", "3", "--batch-size", "8"], capture_output=True, text=True)
     assert r.returncode == 2 and "--processes 3" in r.stderr and not work.exists()
+
+
+def test_several_evaluations_report_their_means_and_keep_seed_0s_chains(tmp_path, monkeypatch):
+    """--evaluations K: seeds 0..K-1 on the same chains; the row's numbers are the means, each evaluation listed."""
+    import json
+
+    bench = _bench(monkeypatch)
+    assert bench.eval_folder(tmp_path, "el3dd", "-p0.012") == tmp_path / "eval-el3dd-p0.012"
+    assert bench.eval_folder(tmp_path, "el3dd", "-p0.012", 2) == tmp_path / "eval-el3dd-p0.012-seed2"
+    folders = []
+    for seed, lengths in enumerate(([2, 0, 1], [1, 1, 0])):
+        f = bench.eval_folder(tmp_path, "el3dd", "", seed)
+        f.mkdir()
+        (f / "chains-0-of-1.jsonl").write_text("".join(json.dumps({"index": i, "success": s}) + "\n" for i, s in enumerate(lengths)))
+        rates = [sum(s >= k for s in lengths) / 3 for k in range(1, 6)]
+        (f / "results.json").write_text(json.dumps({"success_rates": rates, "avg_len": sum(lengths) / 3, "chains": 3, "errors": 0}))
+        folders.append(f)
+    one = bench.policy_row(folders[:1])
+    assert one == {"success_rates": [0.667, 0.333, 0.0, 0.0, 0.0], "avg_len": 1.0, "chains": 3, "errors": 0,
+                   "chain_successes": [2, 0, 1]}
+    two = bench.policy_row(folders)
+    assert two["success_rates"] == [round((2 / 3 + 2 / 3) / 2, 3), round((1 / 3 + 0) / 2, 3), 0.0, 0.0, 0.0]
+    assert two["avg_len"] == round((1.0 + 2 / 3) / 2, 3) and two["chain_successes"] == [2, 0, 1]
+    assert [e["eval_seed"] for e in two["evaluations"]] == [0, 1] and two["evaluations"][1]["chain_successes"] == [1, 1, 0]
+    r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(tmp_path / "none"), "--work", str(tmp_path / "w"),
+                        "--evaluations", "0"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--evaluations 0" in r.stderr and not (tmp_path / "w").exists()

@@ -51,6 +51,9 @@ def test_pairs_by_chain_index_over_the_common_chains(bench, tmp_path):
     ta = r["A"]
     assert ta["tasks"] == {"open_drawer": "2/3", "move_slider_left": "1/2", "turn_on_led": "0/1"}
     assert ta["solved"] == 3 and ta["attempted"] == 6 and ta["solved_after_120_steps"] == 2
+    assert r["same_course"] == 0 and ta["numerics"] == ["unrecorded"]
+    again = bench.pair(bench.read_evaluation(a), bench.read_evaluation(_evaluation(tmp_path / "a2", {0: 2, 1: 0, 2: 1})))
+    assert again["same_course"] == 3  # a repeat ends every chain's subtasks alike
 
 
 def test_evaluations_of_other_chains_are_refused(bench, tmp_path):

@@ -99,3 +99,14 @@ def test_the_report_is_written(tmp_path):
     assert r.returncode == 0, r.stderr
     report = json.loads(out.read_text())
     assert report["benchmark"] == "desk_seeds" and report["seeds"] == 2 and "machine" in report
+
+
+def test_reports_averaging_more_evaluations_are_the_same_recipe(bench, tmp_path):
+    """desk_quality.py --evaluations measures an hour more precisely; it does not change the recipe."""
+    a = _report(tmp_path / "a.json", 0, [0.6, 0.4, 0.2, 0.1, 0.0], evaluations=1)
+    b = _report(tmp_path / "b.json", 1, [0.7, 0.5, 0.3, 0.1, 0.1], evaluations=3)
+    b_report = json.loads(b.read_text())
+    b_report["policies"]["el3dd"]["evaluations"] = [{"eval_seed": s} for s in range(3)]
+    b.write_text(json.dumps(b_report))
+    s = bench.summarize_seeds([a, b])
+    assert [r["evaluations"] for r in s["runs"]] == [1, 3] and s["seeds"] == 2
