@@ -25,8 +25,10 @@ from pathlib import Path
 from el3dd_core.evaluation.results import ResultsError, read_evaluation, summarize
 from report import emit
 
-# What must match for two evaluations to have run the same chains from the same states.
-SAME_CHAINS = ("env", "chains", "seed", "step_budget", "calvin_config")
+# What must match for two evaluations to have run the same chains from the same states. The evaluation
+# seed is not among them: it draws the policy's sampling noise on the same chains, so one policy under two
+# seeds pairs too (how far one evaluation of it is from another, docs/benchmarks.md session 41).
+SAME_CHAINS = ("env", "chains", "step_budget", "calvin_config")
 SLOW_STEPS = 120  # a success after this many env steps is counted apart: the policy retried
 
 
@@ -59,7 +61,7 @@ def side(config: dict, records: list[dict]) -> dict:
     s = summarize(records, config)
     tasks = s["per_task"]
     slow = sum(sub["success"] and sub["steps"] > SLOW_STEPS for r in records for sub in r["subtasks"])
-    return {"policy": config.get("policy"), "success": [round(x, 3) for x in s["success_rates"]],
+    return {"policy": config.get("policy"), "seed": config.get("seed", 0), "success": [round(x, 3) for x in s["success_rates"]],
             "avg_len": round(s["avg_len"], 3), "solved": sum(c["success"] for c in tasks.values()),
             "attempted": sum(c["total"] for c in tasks.values()), f"solved_after_{SLOW_STEPS}_steps": slow,
             "tasks": {t: f"{c['success']}/{c['total']}" for t, c in sorted(tasks.items())},

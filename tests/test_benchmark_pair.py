@@ -54,6 +54,8 @@ def test_pairs_by_chain_index_over_the_common_chains(bench, tmp_path):
     assert r["same_course"] == 0 and ta["numerics"] == ["unrecorded"]
     again = bench.pair(bench.read_evaluation(a), bench.read_evaluation(_evaluation(tmp_path / "a2", {0: 2, 1: 0, 2: 1})))
     assert again["same_course"] == 3  # a repeat ends every chain's subtasks alike
+    reseeded = bench.pair(bench.read_evaluation(a), bench.read_evaluation(_evaluation(tmp_path / "a3", {0: 2, 1: 0}, seed=1)))
+    assert reseeded["chains"] == 2 and (reseeded["A"]["seed"], reseeded["B"]["seed"]) == (0, 1)  # same chains, other noise
 
 
 def test_evaluations_of_other_chains_are_refused(bench, tmp_path):
