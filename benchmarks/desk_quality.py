@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from el3dd_core.diffusion.scheduler import SAMPLERS
+from el3dd_core.geometry.trajectory import ROTATION_TARGETS
 from el3dd_core.policy.configuration import FPS_UPDATES, PATCH_INPUTS, PROPRIOS, preset
 from el3dd_core.training.train_policy import COMPILE_MODES
 from report import emit
@@ -103,6 +104,7 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
             + (["--token-stride", str(args.token_stride)] if args.token_stride else [])
             + (["--fps-factor", str(args.fps_factor)] if args.fps_factor else [])
             + (["--patch-inputs", args.patch_inputs] if args.patch_inputs else [])
+            + (["--rotation-target", args.rotation_target] if args.rotation_target else [])
             + extra + resume)
 
 
@@ -150,6 +152,9 @@ def main() -> None:
                     help="Both policies' value_position (default: the desk-cpu preset's).")
     ap.add_argument("--fps-update", default=None, choices=FPS_UPDATES,
                     help="Both policies' fps_update (train-ldm --fps-update; default: the desk-cpu preset's).")
+    ap.add_argument("--rotation-target", default=None, choices=ROTATION_TARGETS,
+                    help="Both policies' rotation_target (train-ldm --rotation-target; the VAE of a fresh --work is trained "
+                         "with the same; default: the desk-cpu preset's).")
     ap.add_argument("--proprio", default=None, choices=PROPRIOS,
                     help="Both policies' gripper input (train-ldm --proprio; default: the desk-cpu preset's).")
     ap.add_argument("--token-stride", type=int, default=None, choices=(4, 8),
@@ -199,7 +204,8 @@ def main() -> None:
     t0 = time.time()
     if not (w / "vae" / "final" / "metrics.json").exists():
         vae_obs = args.vae_observations or args.observations
-        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", vae_obs]], dict(os.environ))
+        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", vae_obs,
+                           "--rotation-target", args.rotation_target or preset("desk-cpu").rotation_target]], dict(os.environ))
     train = [train_command(args, name, trainer) for name in ("el3dd", "baseline")
              if name in names and not (w / name / "final" / "model.safetensors").exists()]
     if args.training == "together":
@@ -235,6 +241,7 @@ def main() -> None:
               "value_position": args.value_position or preset("desk-cpu").value_position,
               "fps_update": args.fps_update or preset("desk-cpu").fps_update,
               "proprio": args.proprio or preset("desk-cpu").proprio,
+              "rotation_target": args.rotation_target or preset("desk-cpu").rotation_target,
               "token_stride": args.token_stride or preset("desk-cpu").token_stride,
               "fps_factor": args.fps_factor or preset("desk-cpu").fps_factor,
               "patch_inputs": args.patch_inputs or preset("desk-cpu").patch_inputs,

@@ -43,7 +43,7 @@ def main() -> None:
     meta = json.loads((args.data / "meta.json").read_text())
     sbert = next((n for n in meta["embeddings"] if n.startswith("sbert")), None) if m.cfg.sbert_dim else None
     _, val = split_files(meta["files"], 0.1)
-    ds = EpisodeDataset(args.data, DatasetConfig(embeddings=tuple({text, sbert} - {None})), files=val)
+    ds = EpisodeDataset(args.data, DatasetConfig(embeddings=tuple({text, sbert} - {None}), rotation_target=m.cfg.rotation_target), files=val)
     b = _collate(ds, np.random.default_rng(0).permutation(len(ds))[: args.samples])
     sched, sf = m.latent_scheduler, m.vae.cfg.scale_factor
     rows = {}

@@ -206,6 +206,9 @@ def train_ldm(
     fps_update: str = typer.Option(None, "--fps-update",
                                    help="per-step (3DDA: the FPS scene tokens are updated in every denoising pass) or "
                                         "per-observation (once per observation: faster); default: the preset's."),
+    rotation_target: str = typer.Option(None, "--rotation-target",
+                                        help="Frame of the planned rotations: relative (3DDA: Euler deltas from the gripper's "
+                                             "current orientation) or world; --vae must be trained with the same; default: the preset's."),
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
                                           help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
@@ -258,6 +261,8 @@ def train_ldm(
             pcfg.value_position = value_position
         if fps_update is not None:
             pcfg.fps_update = fps_update
+        if rotation_target is not None:
+            pcfg.rotation_target = rotation_target
         if "lseg" in comps:
             pcfg.backbone, pcfg.lseg_size = "lseg", lseg_size
         if backbone_weights is not None:
@@ -308,6 +313,9 @@ def train_vae(
     observations: str = typer.Option("keyposes", "--observations",
                                      help="Whose trajectories: keyposes (interval starts), frames or mixed, as the "
                                           "policy's train-ldm --observations."),
+    rotation_target: str = typer.Option("relative", "--rotation-target",
+                                        help="Frame of the trajectories' rotations: relative (3DDA) or world; the "
+                                             "latent policy trained on this VAE needs the same (train-ldm --rotation-target)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
@@ -319,7 +327,8 @@ def train_vae(
     try:
         cfg = VAETrainConfig(steps=steps, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every,
                              val_every=val_every, seed=seed, observations=observations, device=device)
-        vcfg = VAEConfig(latent_tokens=latent_tokens, latent_dim=latent_dim, width=width, num_layers=layers, kl_weight=kl_weight)
+        vcfg = VAEConfig(latent_tokens=latent_tokens, latent_dim=latent_dim, width=width, num_layers=layers, kl_weight=kl_weight,
+                         rotation_target=rotation_target)
     except ValueError as e:
         fail(str(e))
     with progress_bar() as progress:

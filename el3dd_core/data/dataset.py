@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.embeddings import read_embeddings
 from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.geometry.trajectory import gripper_state, sample_intervals, sample_targets
+from el3dd_core.geometry.trajectory import gripper_state, rotations_to_world, sample_intervals, sample_targets
 
 
 OBSERVATIONS = ("keyposes", "frames", "mixed")
@@ -50,6 +50,8 @@ class DatasetConfig:
         sentence, so with "recorded" a task's samples see only the few sentences its segments drew,
         and a desk policy solved 13 of 40 first subtasks given a training sentence but 2 of 40 given
         the held-out one (docs/benchmarks.md, session 15): it had learnt the sentences, not the task.
+    rotation_target: "relative" (3DDA) or "world": the frame of the targets' rotations
+        (``PolicyConfig.rotation_target``).
     model_image_size: the policy's input side (``PolicyConfig.image_size``): images and points are
         resized to it here, by the same interpolation the policy applies to larger inputs (per sample;
         it gives what the batched call gives, bit for bit), instead of in every training step. Why:
@@ -74,10 +76,15 @@ class DatasetConfig:
     memory_cache_gb: float = 0.0
     instructions: str = "recorded"
     model_image_size: int | None = None
+    rotation_target: str = "relative"
 
     def __post_init__(self):
         if self.model_image_size is not None and self.model_image_size < 1:
             raise ValueError(f"model_image_size must be >= 1 (or None), got {self.model_image_size}")
+        from el3dd_core.geometry.trajectory import ROTATION_TARGETS
+
+        if self.rotation_target not in ROTATION_TARGETS:
+            raise ValueError(f"rotation_target must be one of {', '.join(ROTATION_TARGETS)}; got {self.rotation_target!r}")
         if self.instructions not in INSTRUCTIONS:
             raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
@@ -310,8 +317,11 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}
+            if self.cfg.rotation_target == "world":  # preprocess stores relative rotations
+                traj = np.asarray(tg["trajectory"], dtype=np.float64)
+                tg = {**tg, "trajectory": np.concatenate([traj[:, :3], rotations_to_world(traj[:, 3:], robot[s, 3:6])], -1)}
         else:
-            tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source)
+            tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source, self.cfg.rotation_target)
         sample = {
             "pcd": pts,
             "curr_gripper": torch.from_numpy(gripper_state(robot[s]))[None],

@@ -15,7 +15,8 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
-from el3dd_core.geometry.rotations import euler_to_6d, euler_to_matrix, matrix_to_6d, wrap_angle
+from el3dd_core.geometry.rotations import (euler_to_6d, euler_to_matrix, matrix_to_6d, matrix_to_euler, sixd_to_matrix,
+                                           wrap_angle)
 
 
 KEYPOSE_STARTS = ("3dda", "gap")
@@ -100,11 +101,30 @@ def relative_targets(xyz: np.ndarray, tcp_euler_traj: np.ndarray, current_pos: n
     return rel_xyz, matrix_to_6d(euler_to_matrix(rel_euler))
 
 
+ROTATION_TARGETS = ("relative", "world")
+
+
+def rotations_to_world(rot_6d: np.ndarray, current_euler: np.ndarray) -> np.ndarray:
+    """``relative_targets``' rotations (6D of the wrapped Euler deltas) -> the same poses' world rotations
+    in 6D. ``rot_6d`` (..., P, 6) with ``current_euler`` (..., 3): the gripper's Euler angles at each sample's
+    observed frame. Inverse of ``rotations_from_world``."""
+    rel = matrix_to_euler(sixd_to_matrix(np.asarray(rot_6d, dtype=np.float64)))
+    return matrix_to_6d(euler_to_matrix(wrap_angle(rel + np.asarray(current_euler, dtype=np.float64)[..., None, :])))
+
+
+def plan_euler(rot_6d: np.ndarray, current_euler: np.ndarray, rotation_target: str) -> np.ndarray:
+    """A predicted plan's rotations (P, 6) -> world Euler angles (P, 3), for either ``rotation_target``."""
+    euler = matrix_to_euler(sixd_to_matrix(np.asarray(rot_6d, dtype=np.float64)))
+    if rotation_target == "relative":  # 3DDA: Euler deltas added back
+        euler = euler + np.asarray(current_euler, dtype=np.float64)
+    return wrap_angle(euler)
+
+
 TARGET_SOURCES = ("actions", "states")
 
 
 def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int = 20, actions: np.ndarray | None = None,
-                   source: str = "states") -> dict[str, np.ndarray]:
+                   source: str = "states", rotation_target: str = "relative") -> dict[str, np.ndarray]:
     """The training target of the sample observed at ``start``: the resampled trajectory to ``end``.
 
     ``source`` is what is resampled: ``"states"`` (3DDA: the observed TCP poses of ``robot_obs`` and
@@ -115,7 +135,8 @@ def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int =
     state targets solves 7 of 40 subtasks, action targets 37 (docs/benchmarks.md, "perfect-plan replay").
 
     ``trajectory`` (P, 9) = xyz relative to the gripper's *observed* pose at ``start`` + 6D
-    relative rotation; ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3).
+    rotation, relative (``relative_targets``) or the world's (``rotation_target="world"``);
+    ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3).
     """
     from el3dd_core.geometry.rotations import matrix_to_euler
 
@@ -128,7 +149,11 @@ def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int =
         xyz, mats, opens = resample(actions[:, :3], actions[:, 3:6], actions[:, 6] > 0, start, end, num_poses)
     else:
         xyz, mats, opens = resample(pos, eul, robot_obs[:, 14] > 0, start, end, num_poses)
+    if rotation_target not in ROTATION_TARGETS:
+        raise ValueError(f"rotation target must be one of {', '.join(ROTATION_TARGETS)}, got {rotation_target!r}")
     rel_xyz, rel_rot = relative_targets(xyz, matrix_to_euler(mats), pos[start], eul[start])
+    if rotation_target == "world":
+        rel_rot = matrix_to_6d(mats)
     return {"trajectory": np.concatenate([rel_xyz, rel_rot], axis=-1), "open": opens, "abs_xyz": xyz}
 
 

@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from el3dd_core.diffusion.scheduler import SchedulerConfig
+from el3dd_core.geometry.trajectory import ROTATION_TARGETS
 
 # 3DDA's CALVIN bounds for relative-to-gripper xyz (union of scenes A-D, +-0.01 m).
 CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
@@ -74,6 +75,12 @@ class PolicyConfig:
         Franka hand's full opening: 11 values). Why the width: a closed gripper with nothing between
         its fingers (about 1 mm) and one holding a handle or a block edge (30-40 mm) are the same
         "closed" to the open state, so a missed grasp must otherwise be read from the images.
+    rotation_target: the frame of the planned rotations. "relative" (3DDA's CALVIN setting: each pose's
+        wrapped Euler difference from the gripper's current orientation) or "world" (each pose's own
+        orientation; positions stay relative to the gripper either way). Why "world": the desk expert
+        holds the hand level, so relative targets teach "keep the current tilt"; a policy whose hand
+        tilted during one subtask kept the tilt into the next and closed on a knob's edge
+        (docs/benchmarks.md, session 41). A latent policy's VAE must be trained on the same frame.
     latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2`` with
         sample prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
         over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,
@@ -145,6 +152,7 @@ class PolicyConfig:
     value_position: str = "none"
     fps_update: str = "per-step"
     proprio: str = "position"
+    rotation_target: str = "relative"
 
     def __post_init__(self):
         if isinstance(self.position_scheduler, dict):
@@ -198,6 +206,11 @@ class PolicyConfig:
             raise ValueError(f"fps_update must be one of {', '.join(map(repr, FPS_UPDATES))}, got {self.fps_update!r}")
         if self.proprio not in PROPRIOS:
             raise ValueError(f"proprio must be one of {', '.join(PROPRIOS)}, got {self.proprio!r}")
+        if self.rotation_target not in ROTATION_TARGETS:
+            raise ValueError(f"rotation_target must be one of {', '.join(ROTATION_TARGETS)}, got {self.rotation_target!r}")
+        if self.vae is not None and self.vae.get("rotation_target", "relative") != self.rotation_target:
+            raise ValueError(f"the VAE was trained on {self.vae.get('rotation_target', 'relative')} rotations, "
+                             f"the policy's rotation_target is {self.rotation_target!r}; train the VAE with the same one")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:
             raise ValueError("inference_steps must be in 1..num_train_timesteps")
         if self.diffusion == "latent" and not 1 <= self.inference_steps <= self.latent_scheduler.num_train_timesteps:

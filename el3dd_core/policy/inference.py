@@ -19,8 +19,8 @@ import torch.nn.functional as F
 from el3dd_core.data.dataset import lift_depth
 from el3dd_core.devices import resolve_device, to_device
 from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_euler, matrix_to_quat, sixd_to_matrix
-from el3dd_core.geometry.trajectory import gripper_state
+from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_quat
+from el3dd_core.geometry.trajectory import gripper_state, plan_euler
 from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
 from el3dd_core.sim import cameras as C
 
@@ -133,7 +133,6 @@ class Policy:
             trace["denoising"] = [(xyz[0].double().numpy() + robot_obs[:3], p[0].numpy()) for xyz, p in raw["steps"]]
             trace["fps_xyz"] = raw["fps_xyz"][0].double().numpy() + robot_obs[:3]
         xyz = out["xyz"][0].double().numpy() + robot_obs[:3]
-        rel = matrix_to_euler(sixd_to_matrix(out["rotation_6d"][0].double().numpy()))
-        euler = (rel + robot_obs[3:6] + np.pi) % (2 * np.pi) - np.pi  # 3DDA: Euler deltas added back
+        euler = plan_euler(out["rotation_6d"][0].double().numpy(), robot_obs[3:6], self.model.cfg.rotation_target)
         return {"xyz": xyz, "euler": euler, "quat_xyzw": matrix_to_quat(euler_to_matrix(euler)),
                 "gripper": np.where(out["open"][0].numpy() > 0.5, 1.0, -1.0)}

@@ -292,7 +292,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     pcfg = policy_config or preset(cfg.preset)
     dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache,
                          observations=cfg.observations, memory_cache_gb=cfg.memory_cache_gb,
-                         instructions=cfg.instructions, model_image_size=pcfg.image_size)
+                         instructions=cfg.instructions, model_image_size=pcfg.image_size,
+                         rotation_target=pcfg.rotation_target)
     from el3dd_core.data.embeddings import read_encoder_spec
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
@@ -303,7 +304,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         processor.update(sbert_embedding=sbert, sbert_encoder=read_encoder_spec(data / "embeddings" / f"{sbert}.h5"))
     train_ds = EpisodeDataset(data, dcfg, files=train_files, seed=cfg.seed)
     val_ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings, feature_cache=cfg.feature_cache,
-                                                model_image_size=pcfg.image_size), files=val_files)
+                                                model_image_size=pcfg.image_size, rotation_target=pcfg.rotation_target),
+                           files=val_files)
     if len(train_ds) == 0:
         raise DataError(f"{data}: no training samples")
 
@@ -326,6 +328,9 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         vae = TrajectoryVAE.from_pretrained(cfg.vae)
         if vae.cfg.num_poses != pcfg.num_poses:
             raise ValueError(f"{cfg.vae}: the VAE encodes {vae.cfg.num_poses} poses, the data has {pcfg.num_poses}")
+        if vae.cfg.rotation_target != pcfg.rotation_target:
+            raise ValueError(f"{cfg.vae}: the VAE was trained on {vae.cfg.rotation_target} rotations, the policy's "
+                             f"--rotation-target is {pcfg.rotation_target}; train-vae --rotation-target {pcfg.rotation_target}")
         pcfg.diffusion, pcfg.vae = "latent", vae.cfg.to_dict()
     torch.manual_seed(cfg.seed)
     model = DiffuserActor(pcfg)

@@ -63,12 +63,13 @@ class VAETrainConfig:
 
 
 def load_targets(data: Path, files: list[str], observations: str = "keyposes",
-                 source: str = "states") -> tuple[torch.Tensor, torch.Tensor]:
+                 source: str = "states", rotation_target: str = "relative") -> tuple[torch.Tensor, torch.Tensor]:
     """Targets of the interval starts (stored by preprocess) and, for ``frames``/``mixed``, of every
     other frame (computed here), in the policy dataset's order. ``mixed`` weighs them as that dataset
     draws them: each interval start e - s + 1 times (once per frame of its interval, and once as a
-    frame), every other frame once."""
-    from el3dd_core.geometry.trajectory import sample_intervals, sample_targets
+    frame), every other frame once. ``rotation_target`` "world": the rotations in the world frame
+    (preprocess stores relative ones; they are turned with the gripper's orientation at each start)."""
+    from el3dd_core.geometry.trajectory import rotations_to_world, sample_intervals, sample_targets
 
     trajs, opens = [], []
     for f in files:
@@ -76,13 +77,17 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
         try:
             with h5py.File(path, "r") as h:
                 traj, opn = h["targets/trajectory"][:], h["targets/open"][:]
-                if observations != "keyposes":
+                if observations != "keyposes" or rotation_target == "world":
                     starts = [int(a) for a in h["targets/start"][:]]
+                    robot = h["robot_obs"][:]
+                if observations != "keyposes":
                     num_poses = int(h["targets"].attrs["num_poses"])
                     src = str(h["targets"].attrs.get("source", source))
-                    robot, actions, keys = h["robot_obs"][:], h["actions"][:], h["keyposes"][:]
+                    actions, keys = h["actions"][:], h["keyposes"][:]
         except (OSError, KeyError) as e:
             raise DataError(f"{path}: cannot read targets/trajectory and targets/open ({e})") from None
+        if rotation_target == "world":
+            traj = np.concatenate([traj[..., :3], rotations_to_world(traj[..., 3:], robot[starts, 3:6])], -1).astype(np.float32)
         if observations == "keyposes":
             trajs.append(traj)
             opens.append(opn)
@@ -95,7 +100,7 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
             trajs.append(np.repeat(traj[row[s]][None], n, 0))
             opens.append(np.repeat(opn[row[s]][None], n, 0))
             for t in range(s + 1, e):
-                tg = sample_targets(robot, t, e, num_poses, actions, src)
+                tg = sample_targets(robot, t, e, num_poses, actions, src, rotation_target)
                 trajs.append(tg["trajectory"][None].astype(np.float32))
                 opens.append(tg["open"][None].astype(np.float32))
     if not trajs:
@@ -143,13 +148,15 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
     meta = json.loads(meta_path.read_text())
     train_files, val_files = split_files(meta["files"], cfg.val_fraction)
     source = meta.get("targets", "states")
-    traj, opn = load_targets(data, train_files, cfg.observations, source)
-    val_traj, val_open = load_targets(data, val_files, cfg.observations, source)
-    if len(traj) == 0:
-        raise DataError(f"{data}: no training targets")
     run_cfg = run / "train_config.json"
     ckpt = resume_point(run, resume)
     vcfg = vae_config or VAEConfig()
+    rotation_target = (json.loads((ckpt / "config.json").read_text()).get("rotation_target", "relative")
+                       if ckpt is not None else vcfg.rotation_target)
+    traj, opn = load_targets(data, train_files, cfg.observations, source, rotation_target)
+    val_traj, val_open = load_targets(data, val_files, cfg.observations, source, rotation_target)
+    if len(traj) == 0:
+        raise DataError(f"{data}: no training targets")
     vcfg.position_bounds = (tuple(meta["position_bounds"]["min"]), tuple(meta["position_bounds"]["max"]))
     vcfg.num_poses = int(traj.shape[1])
     if ckpt is not None:
@@ -211,7 +218,8 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
                "train_samples": len(traj),
                "val_samples": len(val_traj), "scale_factor": vae.cfg.scale_factor}
     if cfg.observations != "keyposes":  # the interval starts on their own: where the policy is queried
-        metrics["validation_interval_starts"] = reconstruction_errors(vae, *load_targets(data, val_files))
+        metrics["validation_interval_starts"] = reconstruction_errors(
+            vae, *load_targets(data, val_files, rotation_target=rotation_target))
     write_json(run / "final" / "metrics.json", metrics)
     return {"step": step, "history": history, "validation": final, "run": str(run), "scale_factor": vae.cfg.scale_factor,
             "device": str(device)}

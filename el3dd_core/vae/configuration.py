@@ -19,6 +19,8 @@ class VAEConfig:
     position_bounds: relative xyz bounds (metres) mapped to [-1, 1], from the dataset.
     scale_factor: multiplies latents before diffusion so they have unit variance; computed from
         the training data at the end of ``train-vae`` (1.0 until then).
+    rotation_target: the frame of the trajectories' rotations, "relative" or "world"
+        (``PolicyConfig.rotation_target``; a latent policy's must equal its VAE's).
     """
 
     num_poses: int = 19
@@ -30,6 +32,7 @@ class VAEConfig:
     kl_weight: float = 1e-5
     position_bounds: tuple = CALVIN_REL_BOUNDS
     scale_factor: float = 1.0
+    rotation_target: str = "relative"
 
     def __post_init__(self):
         self.position_bounds = tuple(tuple(float(v) for v in b) for b in self.position_bounds)
@@ -38,6 +41,10 @@ class VAEConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.kl_weight < 0 or self.scale_factor <= 0:
             raise ValueError("kl_weight must be >= 0 and scale_factor > 0")
+        from el3dd_core.geometry.trajectory import ROTATION_TARGETS
+
+        if self.rotation_target not in ROTATION_TARGETS:
+            raise ValueError(f"rotation_target must be one of {', '.join(ROTATION_TARGETS)}, got {self.rotation_target!r}")
         if self.rotation_dim != 6:
             raise ValueError("rotation_dim must be 6 (the 6D rotation of the trajectory targets)")
 
