@@ -38,6 +38,15 @@ def test_expert_reaches_long_chains_and_summary_is_calvins(tmp_path):
     records = read_chains(tmp_path / "chains-0-of-1.jsonl")
     assert [r["chain"] for r in records] == [list(c) for _, c in evaluation_chains(3)]
     assert s["avg_len"] == pytest.approx(np.mean([r["success"] for r in records]))
+    first = records[0]["subtasks"]  # where each subtask began: the reset's home pose, then where the last one ended
+    state, _ = evaluation_chains(3)[0]
+    from el3dd_core.tasks.symbolic import state_to_scene_obs
+    from el3dd_core.sim import layout as L
+
+    home = state_to_scene_obs(state, L.DESK_SPOTS)[0][:6]
+    np.testing.assert_allclose(first[0]["start_pose"][3:], home[3:], atol=2e-3)  # the reset's orientation
+    assert np.linalg.norm(np.subtract(first[0]["start_pose"][:3], home[:3])) < 0.05
+    assert all(len(sub["start_pose"]) == 6 for sub in first) and first[1]["start_pose"] != first[0]["start_pose"]
     assert json.loads((tmp_path / "results.json").read_text())["config"]["step_budget"] == 360
 
 
@@ -137,7 +146,8 @@ def test_policy_renders_only_when_it_plans(tiny_policy):
     r = run_chain(env, agent, 0, state, chain, EVAL_INSTRUCTIONS, 23)
     env.close()
     assert r["error"] is None and r["subtasks"][0]["steps"] == 23
-    assert calls == [("static", "gripper")] * 5 and agent.plans == 5  # steps 0, 5, 10, 15, 20
+    rendering = [c for c in calls if c]  # the rollout reads each subtask's start pose without cameras
+    assert rendering == [("static", "gripper")] * 5 and agent.plans == 5  # steps 0, 5, 10, 15, 20
     assert EVAL_INSTRUCTIONS[chain[0]] not in TRAIN_INSTRUCTIONS[chain[0]]
 
 

@@ -31,6 +31,7 @@ def run_chain(env, agent, index: int, state: dict, chain: tuple, instructions: d
         for k, task in enumerate(chain):
             agent.reset(task, instructions[task], (seed, index, k))
             start = env.task_state()
+            pose = [round(float(v), 4) for v in np.asarray(env.observe(())["robot_obs"])[:6]]
             done, steps = False, 0
             while steps < step_budget and not done:
                 env.step(agent.act(env.observe))
@@ -39,7 +40,7 @@ def run_chain(env, agent, index: int, state: dict, chain: tuple, instructions: d
                 if recorder is not None:
                     recorder.add(env, agent, k)
             env_steps += steps
-            record["subtasks"].append({"task": task, "success": done, "steps": steps})
+            record["subtasks"].append({"task": task, "success": done, "steps": steps, "start_pose": pose})
             if not done:
                 break
             record["success"] += 1
