@@ -1,8 +1,8 @@
 """How far off level the hand is when each subtask starts, and how often later subtasks succeed from a tilted
 hand, from the chain records of `el3dd evaluate` (each subtask's `start_pose`, recorded since session 41).
 
-Why: the desk expert holds the hand level (roll pi, pitch 0: within 0.05 rad at the 99th percentile of the
-demonstrations' frames), so a policy whose hand tilted during one subtask starts the next from a state its
+Why: the desk expert holds the hand level (roll pi, pitch 0: within 0.005 and 0.012 rad at the 90th percentile
+of the demonstrations' frames; the home pose every chain starts from is 0.059 off), so a policy whose hand tilted during one subtask starts the next from a state its
 demonstrations never showed. Session 41 recorded one such later `open_drawer` (0.18 rad of roll, 0.11 of
 pitch at its start) that closed on the knob's edge. This counts it over whole evaluations.
 
@@ -19,7 +19,7 @@ import numpy as np
 from el3dd_core.evaluation.results import ResultsError, read_evaluation
 from report import emit
 
-TILTED = 0.05  # rad: beyond the demonstrations' 99th percentile of roll and pitch off level
+TILTED = 0.1  # rad: beyond CALVIN's home pose (0.059 off level: roll 3.09, pitch -0.03), where every chain starts
 
 
 def tilt(pose: list[float]) -> float:

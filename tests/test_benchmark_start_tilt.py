@@ -26,7 +26,7 @@ def test_tilt_is_the_angle_off_straight_down_whatever_the_yaw(bench):
 
 
 def test_later_subtasks_from_a_tilted_hand_are_counted_apart(bench, tmp_path):
-    level, tilted = [0.1, -0.2, 0.5, np.pi, 0.0, 1.5], [0.1, -0.2, 0.5, np.pi - 0.2, 0.1, 1.5]
+    level, tilted = [0.1, -0.2, 0.5, 3.09, -0.03, 1.5], [0.1, -0.2, 0.5, np.pi - 0.2, 0.1, 1.5]  # home, then tilted
     rows = [{"index": 0, "success": 2, "subtasks": [{"task": "a", "success": True, "start_pose": level},
                                                   {"task": "b", "success": True, "start_pose": level},
                                                   {"task": "c", "success": False, "start_pose": tilted}]},
