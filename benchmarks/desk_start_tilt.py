@@ -2,9 +2,10 @@
 hand, from the chain records of `el3dd evaluate` (each subtask's `start_pose`, recorded since session 41).
 
 Why: the desk expert holds the hand level (roll pi, pitch 0: within 0.005 and 0.012 rad at the 90th percentile
-of the demonstrations' frames; the home pose every chain starts from is 0.059 off), so a policy whose hand tilted during one subtask starts the next from a state its
-demonstrations never showed. Session 41 recorded one such later `open_drawer` (0.18 rad of roll, 0.11 of
-pitch at its start) that closed on the knob's edge. This counts it over whole evaluations.
+of the demonstrations' frames; the home pose every chain starts from is 0.059 off), so a policy whose hand
+tilted during one subtask starts the next from a state its demonstrations never showed. Session 41 recorded
+one such later `open_drawer` (0.18 rad of roll, 0.11 of pitch at its start) that closed on the knob's edge.
+This counts it over whole evaluations.
 
     python benchmarks/desk_start_tilt.py RUN/eval-el3dd-p0.012 OTHER/eval-el3dd-p0.012 --out tilt.json
 """
