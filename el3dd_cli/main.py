@@ -208,7 +208,8 @@ def train_ldm(
                                         "per-observation (once per observation: faster); default: the preset's."),
     rotation_target: str = typer.Option(None, "--rotation-target",
                                         help="Frame of the planned rotations: relative (3DDA: Euler deltas from the gripper's "
-                                             "current orientation) or world; --vae must be trained with the same; default: the preset's."),
+                                             "current orientation), world, or yaw-relative (world roll and pitch, yaw relative to the "
+                                             "gripper's); --vae must be trained with the same; default: the preset's."),
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
                                           help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
@@ -314,7 +315,7 @@ def train_vae(
                                      help="Whose trajectories: keyposes (interval starts), frames or mixed, as the "
                                           "policy's train-ldm --observations."),
     rotation_target: str = typer.Option("relative", "--rotation-target",
-                                        help="Frame of the trajectories' rotations: relative (3DDA) or world; the "
+                                        help="Frame of the trajectories' rotations: relative (3DDA), world or yaw-relative; the "
                                              "latent policy trained on this VAE needs the same (train-ldm --rotation-target)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),

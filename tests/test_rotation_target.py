@@ -10,7 +10,7 @@ import torch
 
 from el3dd_core.data.dataset import DatasetConfig, EpisodeDataset
 from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_6d, wrap_angle
-from el3dd_core.geometry.trajectory import plan_euler, rotations_to_world, sample_targets
+from el3dd_core.geometry.trajectory import plan_euler, rotations_from_relative, rotations_to_world, sample_targets
 from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.training.train_policy import TrainConfig, train
 from el3dd_core.training.train_vae import VAETrainConfig, load_targets, train_vae
@@ -52,12 +52,42 @@ def test_world_targets_are_the_poses_own_orientation_and_plans_read_both_frames(
         sample_targets(robot, 3, 25, 20, rotation_target="absolute")
 
 
-def test_the_dataset_and_the_vae_draw_the_same_world_targets(desk_h5):
+def test_yaw_relative_targets_are_level_in_the_world_and_turn_with_the_hands_yaw():
+    """Roll and pitch are the world's, the yaw the relative one: Rz(-current yaw) times the world rotation."""
+    from el3dd_core.geometry.rotations import matrix_to_euler, sixd_to_matrix
+
+    robot = _tilted_robot_obs()
+    rel = sample_targets(robot, 3, 25, 20)["trajectory"]
+    world = sample_targets(robot, 3, 25, 20, rotation_target="world")["trajectory"]
+    hybrid = sample_targets(robot, 3, 25, 20, rotation_target="yaw-relative")["trajectory"]
+    np.testing.assert_allclose(hybrid[:, :3], rel[:, :3])
+    np.testing.assert_allclose(rotations_from_relative(rel[:, 3:], robot[3, 3:6], "yaw-relative"), hybrid[:, 3:], atol=1e-9)
+    yaw = robot[3, 5]
+    undo = np.array([[np.cos(-yaw), -np.sin(-yaw), 0], [np.sin(-yaw), np.cos(-yaw), 0], [0, 0, 1]])
+    np.testing.assert_allclose(sixd_to_matrix(hybrid[:, 3:]), undo @ sixd_to_matrix(world[:, 3:]), atol=1e-9)
+    e_h, e_w, e_r = (matrix_to_euler(sixd_to_matrix(t[:, 3:])) for t in (hybrid, world, rel))
+    np.testing.assert_allclose(np.cos(e_h[:, :2] - e_w[:, :2]), 1.0, atol=1e-9)  # roll, pitch: the world's
+    np.testing.assert_allclose(e_h[:, 2], e_r[:, 2], atol=1e-9)  # yaw: the relative one
+    # all three frames plan the same world orientations
+    from_rel = plan_euler(rel[:, 3:], robot[3, 3:6], "relative")
+    from_hybrid = plan_euler(hybrid[:, 3:], robot[3, 3:6], "yaw-relative")
+    np.testing.assert_allclose(euler_to_matrix(from_hybrid), euler_to_matrix(from_rel), atol=1e-9)
+    # a hybrid plan follows the hand's yaw, not its tilt
+    tilted = robot[3, 3:6] + [0.1, -0.1, 0.0]
+    np.testing.assert_allclose(plan_euler(hybrid[:, 3:], tilted, "yaw-relative"), from_hybrid, atol=1e-12)
+    turned = plan_euler(hybrid[:, 3:], robot[3, 3:6] + [0, 0, 0.3], "yaw-relative")
+    np.testing.assert_allclose(wrap_angle(turned - from_hybrid), np.tile([0, 0, 0.3], (len(turned), 1)), atol=1e-12)
+    with pytest.raises(ValueError, match="rotation target must be one of"):
+        plan_euler(hybrid[:, 3:], tilted, "absolute")
+
+
+@pytest.mark.parametrize("frame", ["world", "yaw-relative"])
+def test_the_dataset_and_the_vae_draw_the_same_targets(desk_h5, frame):
     """Interval starts come from preprocess's stored (relative) targets, turned; other frames are computed."""
     meta = json.loads((desk_h5 / "meta.json").read_text())
     files = meta["files"][:2]
-    traj, opn = load_targets(desk_h5, files, "mixed", meta.get("targets", "states"), rotation_target="world")
-    ds = EpisodeDataset(desk_h5, DatasetConfig(observations="mixed", embeddings=(), rotation_target="world"), files=files)
+    traj, opn = load_targets(desk_h5, files, "mixed", meta.get("targets", "states"), rotation_target=frame)
+    ds = EpisodeDataset(desk_h5, DatasetConfig(observations="mixed", embeddings=(), rotation_target=frame), files=files)
     rel_ds = EpisodeDataset(desk_h5, DatasetConfig(observations="mixed", embeddings=()), files=files)
     assert len(traj) == len(ds)
     starts = 0
@@ -67,7 +97,7 @@ def test_the_dataset_and_the_vae_draw_the_same_world_targets(desk_h5):
         torch.testing.assert_close(s["trajectory"][:, :3].float(), r["trajectory"][:, :3])
         robot = ds._small[ds.index[i][0]]["robot_obs"]
         direct = sample_targets(robot, s["frame"], s["next_keypose"], 20, ds._small[ds.index[i][0]]["actions"],
-                                ds.target_source, "world")["trajectory"]
+                                ds.target_source, frame)["trajectory"]
         np.testing.assert_allclose(np.asarray(s["trajectory"])[:, 3:], direct[:, 3:], atol=2e-5)
         starts += int("targets" in ds._small[ds.index[i][0]] and s["frame"] in ds._small[ds.index[i][0]]["targets"])
     assert starts > 0  # the stored-target path was exercised

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.embeddings import read_embeddings
 from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.geometry.trajectory import gripper_state, rotations_to_world, sample_intervals, sample_targets
+from el3dd_core.geometry.trajectory import gripper_state, rotations_from_relative, sample_intervals, sample_targets
 
 
 OBSERVATIONS = ("keyposes", "frames", "mixed")
@@ -50,7 +50,7 @@ class DatasetConfig:
         sentence, so with "recorded" a task's samples see only the few sentences its segments drew,
         and a desk policy solved 13 of 40 first subtasks given a training sentence but 2 of 40 given
         the held-out one (docs/benchmarks.md, session 15): it had learnt the sentences, not the task.
-    rotation_target: "relative" (3DDA) or "world": the frame of the targets' rotations
+    rotation_target: "relative" (3DDA), "world" or "yaw-relative": the frame of the targets' rotations
         (``PolicyConfig.rotation_target``).
     model_image_size: the policy's input side (``PolicyConfig.image_size``): images and points are
         resized to it here, by the same interpolation the policy applies to larger inputs (per sample;
@@ -317,9 +317,10 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}
-            if self.cfg.rotation_target == "world":  # preprocess stores relative rotations
+            if self.cfg.rotation_target != "relative":  # preprocess stores relative rotations
                 traj = np.asarray(tg["trajectory"], dtype=np.float64)
-                tg = {**tg, "trajectory": np.concatenate([traj[:, :3], rotations_to_world(traj[:, 3:], robot[s, 3:6])], -1)}
+                turned = rotations_from_relative(traj[:, 3:], robot[s, 3:6], self.cfg.rotation_target)
+                tg = {**tg, "trajectory": np.concatenate([traj[:, :3], turned], -1)}
         else:
             tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source, self.cfg.rotation_target)
         sample = {

@@ -101,22 +101,46 @@ def relative_targets(xyz: np.ndarray, tcp_euler_traj: np.ndarray, current_pos: n
     return rel_xyz, matrix_to_6d(euler_to_matrix(rel_euler))
 
 
-ROTATION_TARGETS = ("relative", "world")
+ROTATION_TARGETS = ("relative", "world", "yaw-relative")
+
+
+def rotations_from_relative(rot_6d: np.ndarray, current_euler: np.ndarray, rotation_target: str) -> np.ndarray:
+    """``relative_targets``' rotations (6D of the wrapped Euler deltas, what preprocess stores) -> the same
+    poses' rotations in ``rotation_target``'s frame, 6D. ``rot_6d`` (..., P, 6) with ``current_euler``
+    (..., 3): the gripper's Euler angles at each sample's observed frame.
+
+    "world": each pose's own orientation. "yaw-relative": the pose's world roll and pitch with its yaw
+    relative to the hand's; CALVIN's Euler angles are extrinsic xyz (R = Rz(yaw) Ry(pitch) Rx(roll)), so
+    this is the world rotation turned back about the world's z by the hand's current yaw. Why: world
+    targets keep the hand level (no tilt carried from one subtask into the next) but most of their
+    variance is the desk's yaw (std 0.47 rad over the desk set, against 0.01 for pitch), which relative
+    targets do not have."""
+    if rotation_target not in ROTATION_TARGETS:
+        raise ValueError(f"rotation target must be one of {', '.join(ROTATION_TARGETS)}, got {rotation_target!r}")
+    rot_6d = np.asarray(rot_6d, dtype=np.float64)
+    if rotation_target == "relative":
+        return rot_6d
+    rel = matrix_to_euler(sixd_to_matrix(rot_6d))
+    world = wrap_angle(rel + np.asarray(current_euler, dtype=np.float64)[..., None, :])
+    euler = world if rotation_target == "world" else np.concatenate([world[..., :2], rel[..., 2:]], -1)
+    return matrix_to_6d(euler_to_matrix(euler))
 
 
 def rotations_to_world(rot_6d: np.ndarray, current_euler: np.ndarray) -> np.ndarray:
-    """``relative_targets``' rotations (6D of the wrapped Euler deltas) -> the same poses' world rotations
-    in 6D. ``rot_6d`` (..., P, 6) with ``current_euler`` (..., 3): the gripper's Euler angles at each sample's
-    observed frame. Inverse of ``rotations_from_world``."""
-    rel = matrix_to_euler(sixd_to_matrix(np.asarray(rot_6d, dtype=np.float64)))
-    return matrix_to_6d(euler_to_matrix(wrap_angle(rel + np.asarray(current_euler, dtype=np.float64)[..., None, :])))
+    """``rotations_from_relative`` into the world frame."""
+    return rotations_from_relative(rot_6d, current_euler, "world")
 
 
 def plan_euler(rot_6d: np.ndarray, current_euler: np.ndarray, rotation_target: str) -> np.ndarray:
-    """A predicted plan's rotations (P, 6) -> world Euler angles (P, 3), for either ``rotation_target``."""
+    """A predicted plan's rotations (P, 6) -> world Euler angles (P, 3), for any ``rotation_target``."""
+    if rotation_target not in ROTATION_TARGETS:
+        raise ValueError(f"rotation target must be one of {', '.join(ROTATION_TARGETS)}, got {rotation_target!r}")
     euler = matrix_to_euler(sixd_to_matrix(np.asarray(rot_6d, dtype=np.float64)))
+    current = np.asarray(current_euler, dtype=np.float64)
     if rotation_target == "relative":  # 3DDA: Euler deltas added back
-        euler = euler + np.asarray(current_euler, dtype=np.float64)
+        euler = euler + current
+    elif rotation_target == "yaw-relative":  # the yaw delta added back; roll and pitch are the world's
+        euler = np.concatenate([euler[..., :2], euler[..., 2:] + current[..., 2:]], -1)
     return wrap_angle(euler)
 
 
@@ -135,7 +159,8 @@ def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int =
     state targets solves 7 of 40 subtasks, action targets 37 (docs/benchmarks.md, "perfect-plan replay").
 
     ``trajectory`` (P, 9) = xyz relative to the gripper's *observed* pose at ``start`` + 6D
-    rotation, relative (``relative_targets``) or the world's (``rotation_target="world"``);
+    rotation, relative (``relative_targets``), the world's (``rotation_target="world"``) or the world's
+    roll and pitch with a relative yaw ("yaw-relative", ``rotations_from_relative``);
     ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3).
     """
     from el3dd_core.geometry.rotations import matrix_to_euler
@@ -151,9 +176,13 @@ def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int =
         xyz, mats, opens = resample(pos, eul, robot_obs[:, 14] > 0, start, end, num_poses)
     if rotation_target not in ROTATION_TARGETS:
         raise ValueError(f"rotation target must be one of {', '.join(ROTATION_TARGETS)}, got {rotation_target!r}")
-    rel_xyz, rel_rot = relative_targets(xyz, matrix_to_euler(mats), pos[start], eul[start])
+    world_euler = matrix_to_euler(mats)
+    rel_xyz, rel_rot = relative_targets(xyz, world_euler, pos[start], eul[start])
     if rotation_target == "world":
         rel_rot = matrix_to_6d(mats)
+    elif rotation_target == "yaw-relative":
+        yaw = wrap_angle(world_euler[:, 2:] - eul[start, 2])
+        rel_rot = matrix_to_6d(euler_to_matrix(np.concatenate([world_euler[:, :2], yaw], -1)))
     return {"trajectory": np.concatenate([rel_xyz, rel_rot], axis=-1), "open": opens, "abs_xyz": xyz}
 
 

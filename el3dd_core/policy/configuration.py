@@ -80,7 +80,10 @@ class PolicyConfig:
         orientation; positions stay relative to the gripper either way). Why "world": the desk expert
         holds the hand level, so relative targets teach "keep the current tilt"; a policy whose hand
         tilted during one subtask kept the tilt into the next and closed on a knob's edge
-        (docs/benchmarks.md, session 41). A latent policy's VAE must be trained on the same frame.
+        (docs/benchmarks.md, session 41). "yaw-relative": the world's roll and pitch, the yaw relative
+        to the gripper's (``geometry.trajectory.rotations_from_relative``): level like "world", without
+        the desk's absolute yaw, most of the world targets' rotation variance. A latent policy's VAE
+        must be trained on the same frame.
     latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2`` with
         sample prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
         over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,

@@ -67,9 +67,10 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
     """Targets of the interval starts (stored by preprocess) and, for ``frames``/``mixed``, of every
     other frame (computed here), in the policy dataset's order. ``mixed`` weighs them as that dataset
     draws them: each interval start e - s + 1 times (once per frame of its interval, and once as a
-    frame), every other frame once. ``rotation_target`` "world": the rotations in the world frame
-    (preprocess stores relative ones; they are turned with the gripper's orientation at each start)."""
-    from el3dd_core.geometry.trajectory import rotations_to_world, sample_intervals, sample_targets
+    frame), every other frame once. ``rotation_target`` other than "relative": the rotations in that frame
+    (preprocess stores relative ones; ``rotations_from_relative`` turns them with the gripper's orientation
+    at each start)."""
+    from el3dd_core.geometry.trajectory import rotations_from_relative, sample_intervals, sample_targets
 
     trajs, opens = [], []
     for f in files:
@@ -77,7 +78,7 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
         try:
             with h5py.File(path, "r") as h:
                 traj, opn = h["targets/trajectory"][:], h["targets/open"][:]
-                if observations != "keyposes" or rotation_target == "world":
+                if observations != "keyposes" or rotation_target != "relative":
                     starts = [int(a) for a in h["targets/start"][:]]
                     robot = h["robot_obs"][:]
                 if observations != "keyposes":
@@ -86,8 +87,9 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
                     actions, keys = h["actions"][:], h["keyposes"][:]
         except (OSError, KeyError) as e:
             raise DataError(f"{path}: cannot read targets/trajectory and targets/open ({e})") from None
-        if rotation_target == "world":
-            traj = np.concatenate([traj[..., :3], rotations_to_world(traj[..., 3:], robot[starts, 3:6])], -1).astype(np.float32)
+        if rotation_target != "relative":
+            traj = np.concatenate([traj[..., :3], rotations_from_relative(traj[..., 3:], robot[starts, 3:6], rotation_target)],
+                                  -1).astype(np.float32)
         if observations == "keyposes":
             trajs.append(traj)
             opens.append(opn)

@@ -19,7 +19,7 @@ class VAEConfig:
     position_bounds: relative xyz bounds (metres) mapped to [-1, 1], from the dataset.
     scale_factor: multiplies latents before diffusion so they have unit variance; computed from
         the training data at the end of ``train-vae`` (1.0 until then).
-    rotation_target: the frame of the trajectories' rotations, "relative" or "world"
+    rotation_target: the frame of the trajectories' rotations, "relative", "world" or "yaw-relative"
         (``PolicyConfig.rotation_target``; a latent policy's must equal its VAE's).
     """
 
