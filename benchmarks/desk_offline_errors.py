@@ -21,6 +21,10 @@ the scripted expert is deterministic.
 the first sampler (default: the policy's own) is reported as ``POLICY``. ddim-zero is deterministic,
 so it is measured with one candidate only.
 
+Beside each policy's error, ``POLICY:span`` is the distance of its sampled last pose from the gripper
+(what ``stay_still``'s error is for the keypose): a policy whose plans stop short has a span below
+``stay_still``'s. ``by_task`` gives both per task (median, mm).
+
 The number of training samples each model has seen is reported beside its errors (steps x batch),
 because on 2 cores that, not the data, is what an hour buys.
 
@@ -134,11 +138,12 @@ def main() -> None:
                  for p, _, _ in policies for sp, k in runs}
         rows: dict[str, list] = {"stay_still": [], **{f"blind_mlp@{n}": [] for n in mlps}, **{v: [] for v in names.values()}}
         spread: dict[str, list] = {str(p): [] for p, _, _ in policies}
-        fixed = []
+        fixed, tasks = [], []
         for c in range(0, len(idx), 32):
             b = _collate(ds, idx[c : c + 32])
             goal = b["trajectory"][:, -1, :3]
             fixed += [t in FIXED_OBJECT_TASKS for t in b["task"]]
+            tasks += list(b["task"])
             rows["stay_still"].append(goal.norm(dim=-1))
             with torch.no_grad():
                 x = torch.cat([b[f"text_{sbert}"].flatten(1), b["curr_gripper"][:, 0, :10]], -1)
@@ -150,12 +155,19 @@ def main() -> None:
                 for sp, k in runs:  # the K draws of el3dd evaluate --candidates K, drawn once for the medoid and the spread
                     sampler = None if sp == "own" else sp
                     xyz = m.sample(repeat_batch(inp, k), torch.Generator().manual_seed(c), sampler=sampler)["xyz"]
-                    rows[names[(str(p), sp, k)]].append((xyz[medoid_pick(xyz, k), -1] - goal).norm(dim=-1))
+                    end = xyz[medoid_pick(xyz, k), -1]
+                    rows[names[(str(p), sp, k)]].append((end - goal).norm(dim=-1))
+                    rows.setdefault(names[(str(p), sp, k)] + ":span", []).append(end.norm(dim=-1))
                     if k == ks[-1] > 1 and sp == samplers[0]:
                         ends = xyz[:, -1].view(len(goal), k, 3)
                         spread[str(p)].append((ends - ends.mean(1, keepdim=True)).norm(dim=-1).mean(1))
         fixed_arr = np.array(fixed)
         report["splits"][split] = {k: summary(torch.cat(v).numpy() * 1000, fixed_arr) for k, v in rows.items()}
+        task_arr = np.array(tasks)
+        report.setdefault("by_task", {})[split] = {
+            t: {"n": int((task_arr == t).sum()), **{k: round(float(np.median(torch.cat(v).numpy()[task_arr == t])) * 1000, 1)
+                                                  for k, v in rows.items() if k == "stay_still" or ":" in k or k in names.values()}}
+            for t in sorted(set(tasks))}
         if ks[-1] > 1:
             report.setdefault("spread_mm", {})[split] = {p: round(float(torch.cat(v).mean()) * 1000, 1)
                                                          for p, v in spread.items()}
