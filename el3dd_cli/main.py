@@ -314,9 +314,13 @@ def train_vae(
     observations: str = typer.Option("keyposes", "--observations",
                                      help="Whose trajectories: keyposes (interval starts), frames or mixed, as the "
                                           "policy's train-ldm --observations."),
-    rotation_target: str = typer.Option("relative", "--rotation-target",
+    preset_name: str = typer.Option("desk-cpu", "--preset",
+                                    help="The policy preset this VAE is for (train-ldm --preset): its rotation frame is the "
+                                         "VAE's default one."),
+    rotation_target: str = typer.Option(None, "--rotation-target",
                                         help="Frame of the trajectories' rotations: relative (3DDA), world or yaw-relative; the "
-                                             "latent policy trained on this VAE needs the same (train-ldm --rotation-target)."),
+                                             "latent policy trained on this VAE needs the same (train-ldm --rotation-target); "
+                                             "default: the --preset's (desk-cpu: yaw-relative, 3dda-calvin: relative)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
@@ -325,11 +329,13 @@ def train_vae(
     from el3dd_core.training.train_vae import VAETrainConfig, train_vae as run_train_vae
     from el3dd_core.vae.configuration import VAEConfig
 
+    from el3dd_core.policy.configuration import preset
+
     try:
         cfg = VAETrainConfig(steps=steps, batch_size=batch_size, lr=lr, checkpoint_every=checkpoint_every,
                              val_every=val_every, seed=seed, observations=observations, device=device)
         vcfg = VAEConfig(latent_tokens=latent_tokens, latent_dim=latent_dim, width=width, num_layers=layers, kl_weight=kl_weight,
-                         rotation_target=rotation_target)
+                         rotation_target=rotation_target or preset(preset_name).rotation_target)
     except ValueError as e:
         fail(str(e))
     with progress_bar() as progress:
@@ -346,7 +352,8 @@ def train_vae(
     v = result["validation"]
     val = (f"held-out reconstruction {v['val_pos_mm']:.2f} mm, {v['val_rot_deg']:.2f} deg, gripper {100 * v['val_gripper_acc']:.2f}%"
            if v else "no held-out episodes")
-    console.print(f"trained {result['step']} steps on {result['device']}, {val}, latent scale {result['scale_factor']:.3f} -> {out / 'final'}",
+    console.print(f"trained {result['step']} steps on {result['device']}, {val}, latent scale {result['scale_factor']:.3f}, "
+                  f"{result['rotation_target']} rotations -> {out / 'final'}",
                   soft_wrap=True)
 
 

@@ -163,6 +163,7 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     from el3dd_core.policy.configuration import preset
     from el3dd_core.training.train_policy import TrainConfig, train
     from el3dd_core.training.train_vae import VAETrainConfig, train_vae
+    from el3dd_core.vae.configuration import VAEConfig
     from el3dd_core.visualization.rerun_log import VisualizeConfig, visualize
     from el3dd_core.visualization.sources import open_episode
 
@@ -196,8 +197,8 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
         vcfg = VAETrainConfig(steps=cfg.vae_steps, val_every=0, observations=cfg.observations)
         tick = stage("train-vae", vcfg.steps)
         with _timed(summary, "train-vae", summary_path):
-            r = train_vae(out / "data", vae_dir, vcfg, resume=(vae_dir / "train_config.json").exists(),
-                          on_step=lambda step, log: tick(1))
+            r = train_vae(out / "data", vae_dir, vcfg, VAEConfig(rotation_target=preset("desk-cpu").rotation_target),
+                          resume=(vae_dir / "train_config.json").exists(), on_step=lambda step, log: tick(1))
         summary["vae"] = r["validation"]
     else:
         summary["vae"] = json.loads((vae_dir / "final" / "metrics.json").read_text())["validation"]
@@ -220,10 +221,14 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
                            ema_decay=cfg.ema_decay, memory_cache_gb=3.0,  # RAM for read samples (speed only)
                            instructions="paraphrases", observations=cfg.observations,
                            noise_draws=cfg.noise_draws, lr=started_lr(run, cfg.lr))
+        # the policy plans in its VAE's rotation frame: the preset's, or "relative" in a demo folder whose VAE
+        # was trained before the desk-cpu preset moved to "yaw-relative" (session 45)
+        policy_config = preset("desk-cpu")
+        policy_config.rotation_target = json.loads((vae_dir / "final" / "config.json").read_text()).get("rotation_target", "relative")
         tick = stage("train-ldm", None)
         with _timed(summary, "train-ldm", summary_path):
             r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(),
-                      policy_config=preset("desk-cpu"), on_step=lambda step, log: tick(1, loss=log["loss"]))
+                      policy_config=policy_config, on_step=lambda step, log: tick(1, loss=log["loss"]))
         summary["train_steps"] = r["step"]
     note(f"train-ldm: EL3DD (latent diffusion + sbert), desk-cpu, {summary.get('train_steps', '?')} steps")
 

@@ -32,7 +32,7 @@ train() {  # train NAME ARGS...: train a row, or resume it if it was interrupted
 
 if [[ ! -f "$OUT/vae/final/model.safetensors" ]]; then
   resume=(); [[ -f "$OUT/vae/train_config.json" ]] && resume=(--resume)
-  el3dd train-vae "$DATA" --out "$OUT/vae" --steps "$VAE_STEPS" "${resume[@]}"
+  el3dd train-vae "$DATA" --out "$OUT/vae" --preset "$PRESET" --steps "$VAE_STEPS" "${resume[@]}"
 fi
 train baseline
 train sbert --components sbert

@@ -354,13 +354,23 @@ def test_train_vae_cli(desk_h5, tmp_path):
 
 
 def test_train_ldm_notes_a_vae_that_never_saw_the_policys_frames(desk_h5, tiny_vae, tmp_path):
-    args = ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--steps", "1", "--val-every", "0",
-            "--checkpoint-every", "0", "--observations"]
+    args = ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--rotation-target", "relative", "--steps", "1",
+            "--val-every", "0", "--checkpoint-every", "0", "--observations"]
     res = CliRunner().invoke(app, args + ["mixed", "--out", str(tmp_path / "m")])
     assert res.exit_code == 0, res.output
     assert "trained on interval starts only" in res.output and "--observations mixed" in res.output
     res = CliRunner().invoke(app, args + ["keyposes", "--out", str(tmp_path / "k")])
     assert res.exit_code == 0 and "interval starts only" not in res.output
+
+
+def test_train_ldm_names_both_fixes_for_a_vae_of_another_frame(desk_h5, tiny_vae, tmp_path):
+    """A relative VAE (one trained before desk-cpu moved to yaw-relative) under the desk-cpu preset: one
+    line naming the policy's option that matches the VAE, and the VAE's that matches the policy."""
+    res = CliRunner().invoke(app, ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--steps", "1", "--val-every", "0",
+                                   "--checkpoint-every", "0", "--out", str(tmp_path / "m")])
+    assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+    assert "trained on relative rotations" in res.output and "pass --rotation-target relative" in res.output
+    assert "train-vae --rotation-target yaw-relative" in res.output
 
 
 def test_latent_sampling_is_not_clipped_to_the_action_range():

@@ -31,6 +31,9 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     assert trained["observations"] == "mixed" and trained["noise_draws"] == 8 and trained["lr"] == 6e-4
     saved = json.loads((tmp_path / "demo" / "policy" / "final" / "config.json").read_text())
     assert saved["fps_update"] == "per-observation"
+    # the desk-cpu preset's level-hand frame, in the VAE and in the policy that plans through it
+    assert saved["rotation_target"] == "yaw-relative" == saved["vae"]["rotation_target"]
+    assert json.loads((tmp_path / "demo" / "vae" / "final" / "config.json").read_text())["rotation_target"] == "yaw-relative"
     spent = json.loads((tmp_path / "demo" / "demo.json").read_text())
     assert set(spent["stage_seconds"]) == {"collect", "preprocess", "train-vae", "train-ldm", "evaluate", "visualize"}
     assert spent["train_minutes"] == 0.1

@@ -136,3 +136,26 @@ def test_a_world_policy_needs_a_world_vae_and_plans_in_the_world_frame(desk_h5, 
     with pytest.raises(ValueError, match="train the VAE with the same one"):
         PolicyConfig(**{**TINY_POLICY, "diffusion": "latent", "vae": {**VAEConfig().to_dict(), "rotation_target": "relative"},
                         "rotation_target": "world"})
+
+
+def test_train_vae_takes_its_frame_from_the_preset_it_is_for(desk_h5, tmp_path):
+    """The README's stage commands, train-vae then train-ldm --vae, both on their default preset, agree on
+    the frame; --preset 3dda-calvin gives 3DDA's relative one; --rotation-target overrides either."""
+    from typer.testing import CliRunner
+
+    from el3dd_cli.main import app
+
+    tiny = ["--steps", "2", "--width", "32", "--batch-size", "8", "--val-every", "0", "--checkpoint-every", "0"]
+    for name, extra, frame in [("d", [], "yaw-relative"), ("c", ["--preset", "3dda-calvin"], "relative"),
+                               ("w", ["--preset", "3dda-calvin", "--rotation-target", "world"], "world")]:
+        res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / name), *tiny, *extra])
+        assert res.exit_code == 0, res.output
+        assert json.loads((tmp_path / name / "final" / "config.json").read_text())["rotation_target"] == frame
+        assert f"{frame} rotations" in res.output
+    res = CliRunner().invoke(app, ["train-ldm", str(desk_h5), "--out", str(tmp_path / "p"), "--vae", str(tmp_path / "d"),
+                                   "--steps", "1", "--val-every", "0", "--checkpoint-every", "0",
+                                   "--batch-size", "2"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "p" / "final" / "config.json").read_text())["rotation_target"] == "yaw-relative"
+    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "x"), "--preset", "huge"])
+    assert res.exit_code == 1 and "unknown preset 'huge'" in res.output and not (tmp_path / "x").exists()

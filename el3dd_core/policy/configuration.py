@@ -82,8 +82,8 @@ class PolicyConfig:
         tilted during one subtask kept the tilt into the next and closed on a knob's edge
         (docs/benchmarks.md, session 41). "yaw-relative": the world's roll and pitch, the yaw relative
         to the gripper's (``geometry.trajectory.rotations_from_relative``): level like "world", without
-        the desk's absolute yaw, most of the world targets' rotation variance. A latent policy's VAE
-        must be trained on the same frame.
+        the desk's absolute yaw, most of the world targets' rotation variance; the ``desk-cpu``
+        preset's since session 45. A latent policy's VAE must be trained on the same frame.
     latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2`` with
         sample prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
         over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,
@@ -254,6 +254,8 @@ PRESETS = {
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
         num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0,
         fps_update="per-observation",  # the desk's best hour over two training seeds (sessions 24, 26)
+        # the level hand: as good or better than "relative" at every training seed measured (sessions 43-45)
+        rotation_target="yaw-relative",
     ),
 }
 

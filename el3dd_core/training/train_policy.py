@@ -330,7 +330,8 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             raise ValueError(f"{cfg.vae}: the VAE encodes {vae.cfg.num_poses} poses, the data has {pcfg.num_poses}")
         if vae.cfg.rotation_target != pcfg.rotation_target:
             raise ValueError(f"{cfg.vae}: the VAE was trained on {vae.cfg.rotation_target} rotations, the policy's "
-                             f"--rotation-target is {pcfg.rotation_target}; train-vae --rotation-target {pcfg.rotation_target}")
+                             f"--rotation-target is {pcfg.rotation_target}; pass --rotation-target {vae.cfg.rotation_target}, or a VAE "
+                             f"trained with train-vae --rotation-target {pcfg.rotation_target}")
         pcfg.diffusion, pcfg.vae = "latent", vae.cfg.to_dict()
     torch.manual_seed(cfg.seed)
     model = DiffuserActor(pcfg)

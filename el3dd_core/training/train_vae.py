@@ -224,4 +224,4 @@ def train_vae(data: str | Path, run: str | Path, cfg: VAETrainConfig, vae_config
             vae, *load_targets(data, val_files, rotation_target=rotation_target))
     write_json(run / "final" / "metrics.json", metrics)
     return {"step": step, "history": history, "validation": final, "run": str(run), "scale_factor": vae.cfg.scale_factor,
-            "device": str(device)}
+            "rotation_target": vae.cfg.rotation_target, "device": str(device)}
