@@ -11,7 +11,9 @@ should expect.
 
 The reports must be one recipe: every setting they all record must be equal, except the training seed and
 what a run measures (its seconds, steps, validation, its data's size where the simulator rounds differently
-between CPUs, its VAE's metrics, the machine). Otherwise it stops and names the setting.
+between CPUs, its VAE's metrics, the machine). Otherwise it stops and names the setting. `--may-differ
+steps,train_minutes_each` lets named settings differ and lists each report's value: hours stopped at a step count
+matched to another frame's hour (sessions 43-45) are one recipe but for where they stopped.
 """
 
 from __future__ import annotations
@@ -48,10 +50,11 @@ def read(path: Path, policy: str) -> dict:
         raise SystemExit(f"{path}: not a desk_quality report with {policy}'s results ({e})") from None
 
 
-def check_one_recipe(paths: list[Path], runs: list[dict]) -> list[str]:
-    """Stop when two reports differ in a setting; -> the settings only some reports record (older ones)."""
+def check_one_recipe(paths: list[Path], runs: list[dict], may_differ: frozenset[str] = frozenset()) -> list[str]:
+    """Stop when two reports differ in a setting not in ``may_differ``; -> the settings only some reports record
+    (older ones)."""
     reports = [r["report"] for r in runs]
-    common = set.intersection(*(set(r) for r in reports)) - MEASURED
+    common = set.intersection(*(set(r) for r in reports)) - MEASURED - may_differ
     for key in sorted(common):
         if any(r[key] != reports[0][key] for r in reports[1:]):
             values = ", ".join(f"{p.name}: {r['report'][key]!r}" for p, r in zip(paths, runs))
@@ -59,7 +62,7 @@ def check_one_recipe(paths: list[Path], runs: list[dict]) -> list[str]:
     seeds = [r["train_seed"] for r in runs]
     if len(set(seeds)) < len(seeds):
         raise SystemExit(f"two reports have the same training seed ({', '.join(f'{p.name}: {s}' for p, s in zip(paths, seeds))})")
-    return sorted(set.union(*(set(r) for r in reports)) - common - MEASURED)
+    return sorted(set.union(*(set(r) for r in reports)) - common - MEASURED - may_differ)
 
 
 def spread(values: list[float]) -> dict:
@@ -72,9 +75,10 @@ def spread(values: list[float]) -> dict:
     return {"mean": round(m, 4), "sd": round(sd, 4), "ci95": [round(m - half, 4), round(m + half, 4)]}
 
 
-def summarize_seeds(paths: list[Path], policy: str = "el3dd") -> dict:
+def summarize_seeds(paths: list[Path], policy: str = "el3dd", may_differ: frozenset[str] = frozenset()) -> dict:
     runs = [read(p, policy) for p in paths]
-    unchecked = check_one_recipe(paths, runs)
+    unchecked = check_one_recipe(paths, runs, may_differ)
+    differing = {key: [r["report"].get(key) for r in runs] for key in sorted(may_differ)}
     s1, al = spread([r["success_rates"][0] for r in runs]), spread([r["avg_len"] for r in runs])
     per_position = [spread([r["success_rates"][k] for r in runs])["mean"] for k in range(len(runs[0]["success_rates"]))]
     met = [r["success_rates"][0] >= TARGET["success_1"] and r["avg_len"] >= TARGET["avg_len"] for r in runs]
@@ -86,16 +90,20 @@ def summarize_seeds(paths: list[Path], policy: str = "el3dd") -> dict:
             "success_1": s1, "avg_len": al, "mean_success_rates": per_position,
             "seeds_meeting_target": sum(met),
             "mean_meets_target": s1["mean"] >= TARGET["success_1"] and al["mean"] >= TARGET["avg_len"],
-            "settings_not_in_every_report": unchecked}
+            "settings_not_in_every_report": unchecked, "settings_allowed_to_differ": differing}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("reports", type=Path, nargs="+", help="desk_quality.py reports (JSON) of one recipe, one per training seed.")
     ap.add_argument("--policy", default="el3dd", help="Which of the reports' policies (el3dd or baseline).")
+    ap.add_argument("--may-differ", default="",
+                    help="Comma-separated settings the reports may differ in (e.g. steps,train_minutes_each); "
+                         "each report's value is listed.")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
-    emit({"benchmark": "desk_seeds", **summarize_seeds(args.reports, args.policy)}, args.out)
+    may_differ = frozenset(k for k in args.may_differ.split(",") if k)
+    emit({"benchmark": "desk_seeds", **summarize_seeds(args.reports, args.policy, may_differ)}, args.out)
 
 
 if __name__ == "__main__":

@@ -110,3 +110,18 @@ def test_reports_averaging_more_evaluations_are_the_same_recipe(bench, tmp_path)
     b.write_text(json.dumps(b_report))
     s = bench.summarize_seeds([a, b])
     assert [r["evaluations"] for r in s["runs"]] == [1, 3] and s["seeds"] == 2
+
+
+def test_settings_named_may_differ_are_listed_per_report_and_others_still_refused(tmp_path):
+    """Hours stopped at step counts matched to another frame's hours: one recipe but for where they stopped."""
+    a = _report(tmp_path / "a.json", 0, [0.6, 0.4, 0.2, 0.1, 0.0], steps=13000)
+    b = _report(tmp_path / "b.json", 1, [0.7, 0.5, 0.3, 0.1, 0.1], steps=18123)
+    r = _run(a, b)
+    assert r.returncode != 0 and "steps differs" in r.stderr
+    out = tmp_path / "seeds.json"
+    r = _run(a, b, "--may-differ", "steps", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["settings_allowed_to_differ"] == {"steps": [13000, 18123]}
+    c = _report(tmp_path / "c.json", 2, [0.7, 0.5, 0.3, 0.1, 0.1], steps=18123, lr=1.2e-3)
+    r = _run(a, c, "--may-differ", "steps")
+    assert r.returncode != 0 and "lr differs" in r.stderr
