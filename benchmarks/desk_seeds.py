@@ -13,7 +13,7 @@ The reports must be one recipe: every setting they all record must be equal, exc
 what a run measures (its seconds, steps, validation, its data's size where the simulator rounds differently
 between CPUs, its VAE's metrics, the machine). Otherwise it stops and names the setting. `--may-differ
 steps,train_minutes_each` lets named settings differ and lists each report's value: hours stopped at a step count
-matched to another frame's hour (sessions 43-46) are one recipe but for where they stopped.
+matched to another frame's hour (sessions 43-47) are one recipe but for where they stopped.
 """
 
 from __future__ import annotations

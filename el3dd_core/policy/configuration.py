@@ -254,7 +254,7 @@ PRESETS = {
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
         num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0,
         fps_update="per-observation",  # the desk's best hour over two training seeds (sessions 24, 26)
-        # the level hand: as good or better than "relative" at every training seed measured (sessions 43-46)
+        # the level hand: better than "relative" at three of four training seeds and on their mean (sessions 43-47)
         rotation_target="yaw-relative",
     ),
 }
