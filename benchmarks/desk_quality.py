@@ -96,7 +96,8 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
                      "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
                      "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
                      "--observations", args.observations, "--instructions", args.instructions,
-                     "--noise-draws", str(args.noise_draws), "--compile", args.compile, "--seed", str(args.train_seed)]
+                     "--noise-draws", str(args.noise_draws), "--instruction-noise", str(args.instruction_noise),
+                     "--compile", args.compile, "--seed", str(args.train_seed)]
             + (["--backbone", args.backbone] if args.backbone else [])
             + (["--value-position", args.value_position] if args.value_position else [])
             + (["--fps-update", args.fps_update] if args.fps_update else [])
@@ -168,6 +169,8 @@ def main() -> None:
                          "sessions 5-14 trained it on keyposes).")
     ap.add_argument("--instructions", default="recorded", choices=("recorded", "paraphrases"),
                     help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
+    ap.add_argument("--instruction-noise", type=float, default=0.0,
+                    help="train-ldm --instruction-noise of both policies (noise on the instruction vectors, relative norm).")
     ap.add_argument("--noise-draws", type=int, default=1,
                     help="train-ldm --noise-draws of both policies (diffusion steps per observation and step).")
     ap.add_argument("--compile", default="eager", choices=COMPILE_MODES,
@@ -235,7 +238,8 @@ def main() -> None:
               "training": args.training, "threads_each": threads, "processes_each": args.processes, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "train_seed": args.train_seed,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
-              "instructions": args.instructions, "noise_draws": args.noise_draws, "compile": args.compile,
+              "instructions": args.instructions, "noise_draws": args.noise_draws, "instruction_noise": args.instruction_noise,
+              "compile": args.compile,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "plan_pace": args.plan_pace, "sampler": args.sampler, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,

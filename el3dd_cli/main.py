@@ -182,6 +182,10 @@ def train_ldm(
                                           "(any training sentence of its task, from the dataset's paraphrases.json)."),
     noise_draws: int = typer.Option(1, "--noise-draws",
                                     help="Diffusion steps per observation and training step, from one scene encoding (3DDA: 1)."),
+    instruction_noise: float = typer.Option(0.0, "--instruction-noise",
+                                            help="Gaussian noise on each training draw's instruction vector, its expected norm "
+                                                 "this fraction of the vector's (0: none, 3DDA); robustness to sentences "
+                                                 "the policy never heard."),
     compile_mode: str = typer.Option("eager", "--compile",
                                      help="eager, or compiled (torch.compile of the training step: faster per step; "
                                           "the first step compiles, minutes on a CPU without inductor's cache)."),
@@ -240,7 +244,7 @@ def train_ldm(
                           components=comps, sbert_embedding=sbert_embedding, vae=None if vae is None else str(vae),
                           feature_cache=feature_cache, max_minutes=max_minutes, observations=observations,
                           augment=augment, memory_cache_gb=memory_cache_gb, instructions=instructions,
-                          noise_draws=noise_draws, compile=compile_mode, device=device)
+                          noise_draws=noise_draws, instruction_noise=instruction_noise, compile=compile_mode, device=device)
         pcfg = preset(preset_name)
         pcfg.sbert_combine = sbert_combine
         if proprio is not None:

@@ -45,13 +45,14 @@ def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, mo
     args = argparse.Namespace(work=tmp_path, data=tmp_path / "d", steps=10, minutes=1.0, ema=0.9997, lr=3e-4,
                               batch_size=8, memory_cache_gb=0.0, lr_schedule="constant", warmup_steps=0,
                               observations="mixed", instructions="paraphrases", noise_draws=8, compile="eager",
-                              train_seed=3, backbone=None, value_position=None, fps_update="per-observation",
+                              instruction_noise=0.4, train_seed=3, backbone=None, value_position=None, fps_update="per-observation",
                               proprio="pose-width", token_stride=4, fps_factor=16,
                               patch_inputs="rgb-xyz", rotation_target="world")
     el3dd = bench.train_command(args, "el3dd", ["el3dd"])
     base = bench.train_command(args, "baseline", ["el3dd"])
     for cmd in (el3dd, base):
         assert cmd[cmd.index("--seed") + 1] == "3"
+        assert cmd[cmd.index("--instruction-noise") + 1] == "0.4"
         assert cmd[cmd.index("--fps-update") + 1] == "per-observation"
         assert cmd[cmd.index("--proprio") + 1] == "pose-width"
         assert cmd[cmd.index("--token-stride") + 1] == "4" and cmd[cmd.index("--fps-factor") + 1] == "16"

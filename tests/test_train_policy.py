@@ -125,6 +125,7 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
                                           (["--value-position", "absolute"], "value_position must be"),
                                           (["--instructions", "any"], "instructions must be one of"),
                                           (["--noise-draws", "0"], "noise_draws must be"),
+                                          (["--instruction-noise", "-1"], "instruction_noise must be in"),
                                           (["--fps-factor", "0"], "fps_factor must be"),
                                           (["--patch-inputs", "xyz"], "patch_inputs must be one of"),
                                           (["--backbone", "cnn", "--patch-inputs", "rgb-xyz"], "needs the 'patch' backbone"),
@@ -391,6 +392,56 @@ def test_noise_draw_runs_resume_exactly_and_refuse_other_draws(h5data, tmp_path)
     path.write_text(json.dumps({"data": "elsewhere"}))  # not a run config: one line naming it, no KeyError
     with pytest.raises(ValueError, match=r"train_config.json: not a train-ldm run config \(KeyError"):
         train(h5data, tmp_path / "one", _cfg(steps=8, val_every=0), resume=True, policy_config=PolicyConfig(**TINY))
+
+
+def test_instruction_noise_runs_resume_exactly_and_refuse_other_noise(h5data, tmp_path):
+    """The instruction noise is drawn from (seed, step), so a resumed run equals the uninterrupted one;
+    it changes what a step learns, so a run started with another amount (or before the field, which
+    counts as 0) refuses to resume with it."""
+    import json
+
+    a = _resumed_equals_uninterrupted(h5data, tmp_path, instruction_noise=0.4, val_every=0)
+    train(h5data, tmp_path / "none", _cfg(val_every=0), policy_config=PolicyConfig(**TINY))
+    none = load_file(str(tmp_path / "none" / "final" / "model.safetensors"))
+    assert any(not torch.equal(a[k], none[k]) for k in a)
+    with pytest.raises(ValueError, match="instruction_noise: 0.4 != 0.2"):
+        train(h5data, tmp_path / "part", _cfg(steps=6, instruction_noise=0.2, val_every=0), resume=True,
+              policy_config=PolicyConfig(**TINY))
+    path = tmp_path / "none" / "train_config.json"
+    old = json.loads(path.read_text())
+    del old["train"]["instruction_noise"]
+    path.write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="instruction_noise: 0.0 != 0.4"):
+        train(h5data, tmp_path / "none", _cfg(steps=6, instruction_noise=0.4, val_every=0), resume=True,
+              policy_config=PolicyConfig(**TINY))
+    for bad in (-0.1, 3.0):
+        with pytest.raises(ValueError, match="instruction_noise must be in"):
+            TrainConfig(instruction_noise=bad)
+
+
+def test_instruction_noise_has_the_asked_relative_norm_and_splits_across_ranks():
+    from el3dd_core.training.train_policy import add_instruction_noise, rank_slices
+
+    g = torch.Generator().manual_seed(0)
+    text = torch.randn(64, 1, 384, generator=g)
+    tokens = torch.randn(64, 5, 16, generator=g)
+    batch = {"text_a": text.clone(), "text_t": tokens.clone()}
+    add_instruction_noise(batch, ("text_a", "text_a", "text_t", None), 0.4, (3, 7), slice(0, 64), 64)
+    rel = (batch["text_a"] - text).norm(dim=-1) / text.norm(dim=-1)
+    assert abs(float(rel.mean()) - 0.4) < 0.01  # a key named twice is perturbed once, not twice
+    rel_tokens = (batch["text_t"] - tokens).norm(dim=-1) / tokens.norm(dim=-1)
+    assert rel_tokens.shape == (64, 5) and abs(float(rel_tokens.mean()) - 0.4) < 0.05
+    again = {"text_a": text.clone()}
+    add_instruction_noise(again, ("text_a",), 0.4, (3, 7), slice(0, 64), 64)
+    assert torch.equal(again["text_a"], batch["text_a"])  # one stream per (seed, step)
+    other = {"text_a": text.clone()}
+    add_instruction_noise(other, ("text_a",), 0.4, (3, 8), slice(0, 64), 64)
+    assert not torch.equal(other["text_a"], batch["text_a"])
+    for rank in range(2):  # each rank perturbs its rows of the global batch as one process would
+        sl, _ = rank_slices(rank, 32, 1)
+        part = {"text_a": text[sl].clone()}
+        add_instruction_noise(part, ("text_a",), 0.4, (3, 7), sl, 64)
+        assert torch.equal(part["text_a"], again["text_a"][sl])
 
 
 def test_rank_slices_of_noise_draws_average_to_the_global_batch(h5data):

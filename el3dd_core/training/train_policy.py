@@ -60,6 +60,13 @@ class TrainConfig:
         0 = read every draw from disk. It changes the speed only: the batches are the same.
     instructions: "recorded" (3DDA) or "paraphrases": which sentence a training draw carries (see
         ``DatasetConfig``); validation always uses the recorded ones.
+    instruction_noise: each training draw's instruction vectors (every text embedding the policy
+        reads) get Gaussian noise whose expected norm is this fraction of the vector's own norm;
+        0 = none (3DDA). Why: evaluation speaks one held-out sentence per task, and a policy that learnt
+        its tasks from ten paraphrases each can plan somewhere else entirely for a sentence a little off
+        them (the desk's "grasp the handle and open the drawer": docs/benchmarks.md, session 48). The
+        noise asks the same plan of every vector near a paraphrase. Drawn from its own stream of
+        ``(seed, step)``, so the batches and diffusion noises are those of the same run without it.
     noise_draws: diffusion steps (and noises) per observation and training step, all denoised from
         one pass of the scene encoder (``DiffuserActor.compute_loss`` says why); 1 is 3DDA's recipe.
         A step then costs the encoder once and the denoiser ``noise_draws`` times.
@@ -98,6 +105,7 @@ class TrainConfig:
     memory_cache_gb: float = 0.0
     instructions: str = "recorded"
     noise_draws: int = 1
+    instruction_noise: float = 0.0
     compile: str = "eager"
     device: str = "auto"
 
@@ -107,6 +115,8 @@ class TrainConfig:
             raise ValueError(f"compile must be one of {', '.join(map(repr, COMPILE_MODES))}, got {self.compile!r}")
         if self.noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
+        if not 0 <= self.instruction_noise <= 2:
+            raise ValueError(f"instruction_noise must be in [0, 2] (a fraction of the vector's norm), got {self.instruction_noise}")
         if self.instructions not in INSTRUCTIONS:
             raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
@@ -218,6 +228,20 @@ def _collate(ds: EpisodeDataset, idx) -> dict:
 
 
 @torch.no_grad()
+def add_instruction_noise(batch: dict, keys, scale: float, stream: tuple[int, int], rows: slice, global_rows: int) -> None:
+    """Perturb each text vector (each token's, for token features) of ``batch`` in place by Gaussian
+    noise of expected norm ``scale`` times its own norm (``TrainConfig.instruction_noise``).
+
+    The noise is drawn for the whole global batch from ``stream`` (seed, step) and this rank's
+    ``rows`` kept, so every world size trains on the same perturbed batch. A key named twice (the
+    sbert component reading the policy's own text embedding) is perturbed once."""
+    g = torch.Generator().manual_seed(int(np.random.SeedSequence([*stream, 2]).generate_state(1)[0]))
+    for key in sorted({k for k in keys if k is not None}):
+        x = batch[key]
+        noise = torch.randn((global_rows, *x.shape[1:]), generator=g)[rows].to(x.dtype)
+        batch[key] = x + noise * (scale * x.norm(dim=-1, keepdim=True) / x.shape[-1] ** 0.5)
+
+
 def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, seed: int,
              sbert_key: str | None = None) -> dict:
     """Denoised-trajectory errors on held-out samples: position (mm), rotation (deg), gripper accuracy."""
@@ -241,7 +265,7 @@ def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, se
 # What a resumed run must share with its start: the samples it draws and how it learns from them. Why:
 # changing one would continue the weights under other rules, and --resume promises the uninterrupted run.
 # steps, max_minutes, checkpoint/validation cadence and the memory cache may change.
-RESUME_FIXED_FIELDS = ("observations", "instructions", "noise_draws", "augment", "batch_size", "seed", "val_fraction", "components", "vae",
+RESUME_FIXED_FIELDS = ("observations", "instructions", "noise_draws", "instruction_noise", "augment", "batch_size", "seed", "val_fraction", "components", "vae",
                        "text_embedding", "sbert_embedding", "feature_cache", "lr", "lr_schedule", "warmup_steps",
                        "weight_decay", "ema_decay")
 
@@ -354,7 +378,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
         from safetensors.torch import load_file
 
         if run_cfg_path.exists():
-            started = {"instructions": "recorded", "noise_draws": 1,  # runs started before these fields
+            started = {"instructions": "recorded", "noise_draws": 1, "instruction_noise": 0.0,  # runs started before these fields
                        **started_options(run_cfg_path)}
             now = json.loads(json.dumps(asdict(cfg)))
             changed = [f"{k}: {started.get(k)!r} != {now[k]!r}" for k in RESUME_FIXED_FIELDS if started.get(k, now[k]) != now[k]]
@@ -421,7 +445,10 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
             t, e_pos, e_rot = model.draw_noise(cfg.batch_size, g, cfg.noise_draws)
             sl, nsl = rank_slices(rank, per_rank, cfg.noise_draws)
             train_ds.augment_round = step
-            batch = to_device(_collate(train_ds, idx[sl]), device)
+            batch = _collate(train_ds, idx[sl])
+            if cfg.instruction_noise:
+                add_instruction_noise(batch, (text_key, sbert_key), cfg.instruction_noise, (cfg.seed, step), sl, cfg.batch_size)
+            batch = to_device(batch, device)
             out = net(batch, text_key, to_device((t[nsl], e_pos[nsl], e_rot[nsl]), device), sbert_key)
             opt.zero_grad(set_to_none=True)
             out["loss"].backward()
