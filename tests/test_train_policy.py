@@ -523,3 +523,20 @@ def test_samples_resized_to_the_model_equal_the_policy_resizing_a_batch(h5data):
     assert nf == ns == len(idx) and bytes_small * (a["rgb"].shape[-1] / TINY["image_size"]) ** 2 == pytest.approx(bytes_full)
     with pytest.raises(ValueError, match="model_image_size"):
         DatasetConfig(model_image_size=0)
+
+
+def test_validation_builds_no_autograd_graph(h5data, tmp_path, monkeypatch):
+    """Session 48 put a helper between ``validate`` and its ``torch.no_grad`` decorator; validation then
+    sampled with autograd on (same numbers, a graph per denoising step). It must sample without one."""
+    from el3dd_core.policy.modeling import DiffuserActor
+
+    seen = []
+    real = DiffuserActor.sample
+
+    def spy(self, *a, **kw):
+        seen.append(torch.is_grad_enabled())
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(DiffuserActor, "sample", spy)
+    train(h5data, tmp_path / "run", _cfg(steps=2, val_every=2, val_fraction=0.5), policy_config=PolicyConfig(**TINY))
+    assert seen and not any(seen)

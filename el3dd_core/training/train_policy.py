@@ -64,7 +64,7 @@ class TrainConfig:
         reads) get Gaussian noise whose expected norm is this fraction of the vector's own norm;
         0 = none (3DDA). Why: evaluation speaks one held-out sentence per task, and a policy that learnt
         its tasks from ten paraphrases each can plan somewhere else entirely for a sentence a little off
-        them (the desk's "grasp the handle and open the drawer": docs/benchmarks.md, session 48). The
+        them (the desk's "grasp the handle and close the drawer": docs/benchmarks.md, session 48). The
         noise asks the same plan of every vector near a paraphrase. Drawn from its own stream of
         ``(seed, step)``, so the batches and diffusion noises are those of the same run without it.
     noise_draws: diffusion steps (and noises) per observation and training step, all denoised from
@@ -227,7 +227,6 @@ def _collate(ds: EpisodeDataset, idx) -> dict:
     return torch.utils.data.default_collate([ds[int(i)] for i in idx])
 
 
-@torch.no_grad()
 def add_instruction_noise(batch: dict, keys, scale: float, stream: tuple[int, int], rows: slice, global_rows: int) -> None:
     """Perturb each text vector (each token's, for token features) of ``batch`` in place by Gaussian
     noise of expected norm ``scale`` times its own norm (``TrainConfig.instruction_noise``).
@@ -242,6 +241,7 @@ def add_instruction_noise(batch: dict, keys, scale: float, stream: tuple[int, in
         batch[key] = x + noise * (scale * x.norm(dim=-1, keepdim=True) / x.shape[-1] ** 0.5)
 
 
+@torch.no_grad()
 def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, seed: int,
              sbert_key: str | None = None) -> dict:
     """Denoised-trajectory errors on held-out samples: position (mm), rotation (deg), gripper accuracy."""
