@@ -85,6 +85,11 @@ from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.training.train_policy import TrainConfig, train
 cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5, compile=sys.argv[3])
 train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
+# Every process returns with rank 0's final weights written and the group it started destroyed (a process
+# that exited with its gloo group alive while rank 0 still saved died with SIGABRT once in CI, session 49).
+import os, pathlib, torch.distributed as dist
+assert not dist.is_initialized(), "train left its process group alive"
+assert (pathlib.Path(sys.argv[2]) / "final" / "model.safetensors").exists(), "returned before rank 0 saved"
 """ % TINY
 
 
@@ -99,7 +104,7 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
     r = subprocess.run([sys.executable, str(script), str(h5data), str(tmp_path / "one"), "eager"], env=env,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533",
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
                         str(script), str(h5data), str(tmp_path / "two"), compile_mode], env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     a = load_file(str(tmp_path / "one" / "final" / "model.safetensors"))

@@ -194,16 +194,18 @@ def split_files(files: list[str], val_fraction: float) -> tuple[list[str], list[
     return [f for f in files if f not in val], val
 
 
-def _dist(device: torch.device) -> tuple[int, int]:
-    """(rank, world size) under torchrun, else (0, 1). NCCL for GPUs, gloo for CPU processes: the
-    backend follows the device the run computes on, not whether the machine has a GPU."""
+def _dist(device: torch.device) -> tuple[int, int, bool]:
+    """(rank, world size, whether this call started the process group) under torchrun, else (0, 1, False).
+    NCCL for GPUs, gloo for CPU processes: the backend follows the device the run computes on, not whether
+    the machine has a GPU."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         import torch.distributed as dist
 
-        if not dist.is_initialized():
+        started = not dist.is_initialized()
+        if started:
             dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
+        return dist.get_rank(), dist.get_world_size(), started
+    return 0, 1, False
 
 
 def update_ema(ema: list[torch.Tensor], weights: list[torch.Tensor], decay: float) -> None:
@@ -284,11 +286,32 @@ def started_options(path: Path) -> dict:
 
 def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = False,
           on_step: Callable[[int, dict], None] | None = None, policy_config: PolicyConfig | None = None) -> dict:
-    data, run = Path(data), Path(run)
+    """Train a policy on ``data`` into the run folder ``run`` (one process, or each of torchrun's).
+
+    Under torchrun every process returns only once rank 0 has written the final weights, and a process
+    group this call started is destroyed before it returns or raises. Why: a process that left with its
+    gloo group alive while rank 0 was still saving could die at interpreter exit with SIGABRT (seen once in
+    CI, session 49), failing a run whose weights were fine."""
     device = resolve_device(cfg.device)
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    rank, world = _dist(device)
+    rank, world, started_group = _dist(device)
+    try:
+        result = _train(Path(data), Path(run), cfg, resume, on_step, policy_config, device, rank, world)
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()  # rank 0 has written final/ and final_ema/
+        return result
+    finally:
+        if started_group:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(data: Path, run: Path, cfg: TrainConfig, resume: bool, on_step: Callable[[int, dict], None] | None,
+           policy_config: PolicyConfig | None, device: torch.device, rank: int, world: int) -> dict:
     if cfg.batch_size % world:
         raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {world} processes")
     meta_path = data / "meta.json"
