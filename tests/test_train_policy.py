@@ -87,7 +87,7 @@ cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fr
 train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
 # Every process returns with rank 0's final weights written and the group it started destroyed (a process
 # that exited with its gloo group alive while rank 0 still saved died with SIGABRT once in CI, session 49).
-import os, pathlib, torch.distributed as dist
+import pathlib, torch.distributed as dist
 assert not dist.is_initialized(), "train left its process group alive"
 assert (pathlib.Path(sys.argv[2]) / "final" / "model.safetensors").exists(), "returned before rank 0 saved"
 """ % TINY
