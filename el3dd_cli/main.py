@@ -28,8 +28,9 @@ def collect(
     chain_length: int = typer.Option(5, "--chain-length", help="Subtasks per recorded chain (1..5)."),
     subtask_steps: int = typer.Option(360, "--subtask-steps", help="Step budget of each subtask."),
     segment_end: str = typer.Option("success", "--segment-end",
-                                    help="success (an annotation ends where the oracle first sees the task done) or "
-                                         "skill (the expert finishes its skill and the annotation covers it)."),
+                                    help="success (an annotation ends where the oracle first sees the task done), "
+                                         "skill (the expert finishes its skill and the annotation covers it) or "
+                                         "motion (past success to the end of the task's motion, blocks pushed 0.16 m)."),
     recoveries: float = typer.Option(0.0, "--recoveries",
                                      help="Fraction (0..1) of grasping subtasks whose expert first misses the grasp by "
                                           "2-5 cm and recovers; only the recovery is annotated."),

@@ -89,7 +89,7 @@ def test_cli_bad_input_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "1",
                         "--segment-end", "end"], capture_output=True, text=True)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert r.returncode == 1 and len(lines) == 1 and "--segment-end must be success or skill" in lines[0]
+    assert r.returncode == 1 and len(lines) == 1 and "--segment-end must be success, skill or motion" in lines[0]
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "1",
                         "--recoveries", "2"], capture_output=True, text=True)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
@@ -150,3 +150,34 @@ def test_recoveries_annotate_the_recovery_and_not_the_miss(dataset, tmp_path):
         collect(tmp_path / "rec", CollectConfig(episodes=1, seed=cfg.seed, chain_length=cfg.chain_length))
     with pytest.raises(CollectError, match="--recoveries"):
         CollectConfig(episodes=1, recoveries=1.5)
+
+
+@pytest.mark.parametrize("seed,task,scene_index", [(0, "push_blue_block_left", 12), (6, "close_drawer", 1)])
+def test_motion_segments_run_to_the_end_of_the_tasks_motion(tmp_path, seed, task, scene_index):
+    """--segment-end motion: past success to where the expert's motion comes to rest, no release or retreat;
+    a push moves its block well past CALVIN's 0.10 m, a drawer slides on past the oracle's threshold."""
+    ends = {}
+    for mode in ("success", "motion", "skill"):
+        cfg = CollectConfig(episodes=1, seed=seed, chain_length=1, segment_end=mode)
+        assert collect(tmp_path / mode, cfg)["successful_subtasks"] == 1
+        ann = np.load(tmp_path / mode / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+        assert ann["language"]["task"] == [task]
+        ends[mode] = ann["info"]["indx"][0]
+    (s0, e0), (s1, e1), (s2, e2) = ends["success"], ends["motion"], ends["skill"]
+    assert s0 == s1 == s2 and e0 < e1 < e2, ends
+
+    def scene(mode, fid):
+        with np.load(tmp_path / mode / f"episode_{fid:07d}.npz") as z:
+            return z["scene_obs"][scene_index], z["actions"]
+
+    moved = abs(scene("motion", e1)[0] - scene("motion", s1)[0])
+    if task.startswith("push_"):
+        assert moved > 0.115, moved  # pushed 0.16 instead of 0.13: a margin past the 0.10 asked
+        assert abs(scene("success", e0)[0] - scene("success", s0)[0]) < 0.11
+    else:
+        assert moved > abs(scene("success", e0)[0] - scene("success", s0)[0]) + 0.03, moved
+    last, before = scene("motion", e1)[1], scene("motion", e1 - 1)[1]
+    assert not np.array_equal(last, before)  # it ends on the motion's last step, not on a hold after it
+    assert scene("motion", e1)[1][6] == -1.0  # no release: still closed on the knob, or closed to push
+    if task == "close_drawer":
+        assert scene("skill", e2)[1][6] == 1.0  # skill goes on to let go

@@ -27,7 +27,8 @@ from el3dd_core.tasks.symbolic import TASK_NAMES, initial_states, is_valid_chain
 FRAMES_PER_EPISODE = 2000  # > 5 subtasks x 360 steps
 MAX_EPISODES = 10_000_000 // FRAMES_PER_EPISODE - 1
 FORMAT = "el3dd-collect/1"
-SEGMENT_ENDS = ("success", "skill")
+SEGMENT_ENDS = ("success", "skill", "motion")
+MOTION_PUSH_TRAVEL = 0.16  # segment_end="motion": the expert pushes a block this far (the default 0.13 ends at the threshold)
 
 
 class CollectError(ValueError):
@@ -45,6 +46,12 @@ class CollectConfig:
         step after which the oracle still sees the task done. Why it exists:
         with "success" every demonstration stops exactly at the oracle's threshold (a drawer pushed
         12 of the 12 cm asked), so a policy that stops a little short of its target fails.
+        "motion": past success the expert goes on to the end of the motion it is in (the drawer's or
+        the slider's whole slide, the rest of a lift or a push), and no further: the release and the
+        retreat that "skill" adds are left out, so the next subtask starts where the task's motion
+        ended. Blocks are pushed 0.16 m instead of 0.13 (which ends 0-7 mm past CALVIN's 0.10).
+        Why: policies plan keyposes to within a centimetre or two, and pushes and drawers that stop
+        just short failed (docs/benchmarks.md, session 50)
     recoveries: the fraction of subtasks with a grasp (lift, rotate, unstack, drawer, slider, switch)
         whose expert first misses it: goes down 2-5 cm beside the grasp, closes (on nothing or an edge), then
         opens, backs off and does the task. The miss is recorded but outside the annotation, which
@@ -65,7 +72,8 @@ class CollectConfig:
         if not 0.0 <= self.recoveries <= 1.0:
             raise CollectError(f"--recoveries must be in 0..1, got {self.recoveries}")
         if self.segment_end not in SEGMENT_ENDS:
-            raise CollectError(f"--segment-end must be {' or '.join(SEGMENT_ENDS)}, got {self.segment_end!r}")
+            raise CollectError(f"--segment-end must be {', '.join(SEGMENT_ENDS[:-1])} or {SEGMENT_ENDS[-1]}, "
+                              f"got {self.segment_end!r}")
         if not 1 <= self.episodes <= MAX_EPISODES:
             raise CollectError(f"--episodes must be in 1..{MAX_EPISODES}, got {self.episodes}")
         if not 1 <= self.chain_length <= 5:
@@ -90,6 +98,11 @@ def _rel_action(target_pos, target_euler, g, robot_obs) -> np.ndarray:
     deul = np.asarray(target_euler) - robot_obs[3:6]
     deul = (deul + np.pi) % (2 * np.pi) - np.pi
     return np.concatenate([dpos, np.clip(deul / 0.05, -1, 1), [g]])
+
+
+def _holds(action, previous) -> bool:
+    """The expert's action repeats the one before: its target has stopped moving (a settle, a gripper hold)."""
+    return previous is not None and all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(action, previous))
 
 
 def _frame_path(out: Path, frame_id: int) -> Path:
@@ -117,7 +130,7 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
     env = env or DeskEnv(render=("static", "gripper"))
     try:
         obs = env.reset(robot_obs, scene_obs)
-        expert = Expert(env)
+        expert = Expert(env, push_travel=MOTION_PUSH_TRAVEL if cfg.segment_end == "motion" else Expert.PUSH_TRAVEL)
         first = index * FRAMES_PER_EPISODE
         frame = first
         annotations = []
@@ -127,10 +140,13 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
         def play(actions, task, start_snap, budget) -> tuple[int, int | None]:
             """Record and execute up to ``budget`` actions; (steps, the last frame that left the task done)."""
             nonlocal frame, obs
-            steps, last_done = 0, None
+            steps, last_done, previous = 0, None, None
             for action in actions:
                 if steps >= budget:
                     break
+                if cfg.segment_end == "motion" and last_done is not None and _holds(action, previous):
+                    break  # done, and the motion it was done in has come to rest
+                previous = action
                 pos, euler, g = env.parse_action(action)
                 robot = obs["robot_obs"]
                 np.savez_compressed(

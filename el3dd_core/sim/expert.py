@@ -40,9 +40,15 @@ def grasp_yaw(block_yaw: float) -> float:
 class Expert:
     """``run(env, task)`` executes one task; ``actions(env, task)`` yields its absolute actions."""
 
-    def __init__(self, env: DeskEnv):
+    PUSH_TRAVEL = 0.13  # the hand's travel in a block push: the block moves 0.10-0.11 m, CALVIN's 0.10 asked
+
+    def __init__(self, env: DeskEnv, push_travel: float = PUSH_TRAVEL):
+        """push_travel: how far the hand moves a pushed block's side (m). Why not fixed: at 0.13 the
+        block stops 0-7 mm past the oracle's 0.10, so demonstrations that run past success
+        (``collect --segment-end motion``) push farther, and the policy learns a margin."""
         self.env = env
         self._gripper = OPEN
+        self.push_travel = push_travel
 
     # --------------------------------------------------------------- primitives
     def _tcp(self) -> tuple[np.ndarray, Rotation]:
@@ -183,7 +189,7 @@ class Expert:
         elif task.startswith("push_into_drawer"):
             yield from self.push_into_drawer()
         elif task.startswith("push_"):
-            yield from self.push(parts[1], 0.13 if parts[-1] == "right" else -0.13)
+            yield from self.push(parts[1], self.push_travel if parts[-1] == "right" else -self.push_travel)
         elif task in ("move_slider_left", "move_slider_right"):
             d = L.SLIDER_RANGE[1] + 0.01
             yield from self.slide_knob("slide_link", np.array([-d if task.endswith("left") else d, 0, 0]))
