@@ -24,7 +24,7 @@ ANCHORS = ("recorded", "actual")
 
 
 def replay_segment(env, path: str | Path, source: str | None = None, anchor: str = "recorded",
-                   num_poses: int = 20) -> dict:
+                   num_poses: int = 20, shortfall: float = 0.0) -> dict:
     """-> {"task", "success", "steps"} of one segment (an h5 file written by ``el3dd preprocess``).
 
     ``source``: "states" or "actions"; None = what the dataset's own targets were made from.
@@ -33,7 +33,14 @@ def replay_segment(env, path: str | Path, source: str | None = None, anchor: str
     demonstration had at the observed frame: the targets replayed as absolute poses) or "actual"
     (where the arm is now, as a policy does; errors then add up over the intervals, which a policy
     that sees the scene can correct and a blind replay cannot).
+
+    ``shortfall`` (m): every interval's plan stops this far short of its keypose, its poses pulled
+    towards the interval's start in proportion (the hand stays where an interval shorter than that starts). Why:
+    a policy's keyposes are a centimetre or two off, and a task whose demonstrations end exactly at
+    the oracle's threshold fails when they fall short; this measures how much short a dataset forgives.
     """
+    if shortfall < 0:
+        raise ValueError(f"shortfall must be >= 0 m, got {shortfall}")
     if source is not None and source not in TARGET_SOURCES:
         raise ValueError(f"source must be one of {', '.join(TARGET_SOURCES)}, got {source!r}")
     if anchor not in ANCHORS:
@@ -51,6 +58,9 @@ def replay_segment(env, path: str | Path, source: str | None = None, anchor: str
         tg = sample_targets(robot, s, e, num_poses, actions, source)
         base = robot[s] if anchor == "recorded" else np.asarray(env.observe(())["robot_obs"])
         xyz = tg["trajectory"][:, :3] + base[:3]
+        if shortfall > 0:
+            reach = float(np.linalg.norm(xyz[-1] - base[:3]))
+            xyz = base[:3] + (xyz - base[:3]) * max(0.0, 1.0 - shortfall / reach) if reach > 0 else xyz
         rel = matrix_to_euler(sixd_to_matrix(tg["trajectory"][:, 3:].astype(np.float64)))
         euler = (rel + base[3:6] + np.pi) % (2 * np.pi) - np.pi
         for i in range(len(xyz)):
