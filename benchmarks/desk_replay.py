@@ -35,6 +35,14 @@ def _csv(text: str, allowed: tuple | None, what: str, ap) -> list:
     return items
 
 
+def _episode(path: Path, frames_per_episode: int) -> int:
+    """The collect episode a segment comes from: collect gives episode e the frames from e * frames_per_episode."""
+    import h5py
+
+    with h5py.File(path, "r") as h:
+        return int(h.attrs["start_frame"]) // frames_per_episode
+
+
 def replay_dataset(env, data: Path, files: list[str], sources, anchors, shortfalls_mm, num_poses: int) -> dict:
     results = {}
     for source in sources:
@@ -85,12 +93,7 @@ def main() -> None:
             meta = json.loads(meta_path.read_text())
             files = meta["files"]
             if args.episodes is not None:
-                import h5py
-
-                def episode(f):
-                    with h5py.File(data / f, "r") as h:
-                        return int(h.attrs["start_frame"]) // FRAMES_PER_EPISODE
-                files = [f for f in files if episode(f) < args.episodes]
+                files = [f for f in files if _episode(data / f, FRAMES_PER_EPISODE) < args.episodes]
             files = files[: args.segments]
             report["datasets"][str(data)] = {
                 "segments": len(files),
@@ -102,6 +105,7 @@ def main() -> None:
         report = {"benchmark": "desk_replay", "data": name, **only}
     report["seconds"] = round(time.perf_counter() - t0, 1)
     emit(report, args.out)
+
 
 if __name__ == "__main__":
     main()

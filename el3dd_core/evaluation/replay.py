@@ -35,9 +35,9 @@ def replay_segment(env, path: str | Path, source: str | None = None, anchor: str
     that sees the scene can correct and a blind replay cannot).
 
     ``shortfall`` (m): every interval's plan stops this far short of its keypose, its poses pulled
-    towards the interval's start in proportion (the hand stays where an interval shorter than that starts). Why:
-    a policy's keyposes are a centimetre or two off, and a task whose demonstrations end exactly at
-    the oracle's threshold fails when they fall short; this measures how much short a dataset forgives.
+    towards the interval's start in proportion (the hand stays where an interval shorter than that
+    starts). Why: a policy's keyposes are a centimetre or two off, and a task whose demonstrations end
+    exactly at the oracle's threshold fails when they fall short; this measures how much a dataset forgives.
     """
     if shortfall < 0:
         raise ValueError(f"shortfall must be >= 0 m, got {shortfall}")
