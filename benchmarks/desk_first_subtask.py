@@ -78,13 +78,8 @@ def waypoints(actions: np.ndarray) -> list[np.ndarray]:
 
 
 def reached_in_order(tcp: np.ndarray, wps: list[np.ndarray], thr: float) -> int:
-    t0 = 0
-    for n, w in enumerate(wps):
-        hit = np.nonzero(np.linalg.norm(tcp[t0:] - w, axis=1) < thr)[0]
-        if len(hit) == 0:
-            return n
-        t0 += int(hit[0])
-    return len(wps)
+    miss = first_miss(tcp, wps, thr)
+    return len(wps) if miss is None else miss["waypoint"]
 
 
 def first_miss(tcp: np.ndarray, wps: list[np.ndarray], thr: float) -> dict | None:
