@@ -1,11 +1,12 @@
 import json
 
 import numpy as np
+import pytest
 
 from el3dd_core.sim import layout as L
 from el3dd_core.tasks.symbolic import (
-    TASK_CATEGORIES, TASK_NAMES, apply_task, evaluation_chains, fnv1_32, initial_states, is_valid_chain,
-    state_hash, state_to_scene_obs,
+    TASK_CATEGORIES, TASK_NAMES, _chains_for_state, apply_task, calvin_shuffle, chain_counts, evaluation_chains,
+    fnv1_32, initial_states, is_valid_chain, state_hash, state_to_scene_obs,
 )
 
 
@@ -23,6 +24,41 @@ def test_192_initial_states():
         assert blocks.count("table") in (1, 2)
 
 
+def _reference_in_drawing_order(reference_dir) -> list[dict]:
+    """The reference chains unshuffled: CALVIN's final shuffle is a fixed permutation of 1000 places."""
+    ref = json.loads((reference_dir / "calvin_eval_sequences.json").read_text())
+    places = calvin_shuffle(list(range(len(ref))))  # places[k]: the drawn pair that lands at k
+    drawn = [None] * len(ref)
+    for k, place in enumerate(places):
+        drawn[place] = ref[k]
+    return drawn
+
+
+def test_sampled_states_draw_calvins_chains_in_order(reference_dir):
+    """A quarter of the start states (the default suite's share of the full check below; drawing all
+    1000 chains takes ~45 s on a slow core), including the ones that need the most draws."""
+    drawn = _reference_in_drawing_order(reference_dir)
+    states, counts = initial_states(), chain_counts(1000)
+    offsets = np.cumsum([0] + counts)
+    checked = sorted({*range(0, 192, 4), 5, 8, 17, 55, 127})
+    for i in checked:
+        mine = _chains_for_state(states[i], counts[i], i)
+        theirs = drawn[offsets[i]:offsets[i + 1]]
+        assert [r["initial_state"] for r in theirs] == [states[i]] * counts[i]
+        assert [list(c) for c in mine] == [r["tasks"] for r in theirs], f"state {i}"
+
+
+def test_drawing_chains_leaves_numpys_global_generator_alone():
+    # CALVIN's own order is checked above: a wrong final shuffle would put other states in each block.
+    np.random.seed(7)
+    expected = np.random.rand(3)
+    np.random.seed(7)
+    calvin_shuffle(list(range(10)))
+    evaluation_chains(3)
+    np.testing.assert_array_equal(np.random.rand(3), expected)
+
+
+@pytest.mark.slow
 def test_chains_match_calvin_exactly(reference_dir):
     ref = json.loads((reference_dir / "calvin_eval_sequences.json").read_text())
     got = evaluation_chains(1000)

@@ -194,22 +194,64 @@ def _chains_for_state(state: dict, count: int, index: int) -> list[tuple[str, ..
     """CALVIN's rejection sampler for one start state.
 
     ``np.random.choice(names, 5, replace=False)`` is ``permutation(len(names))[:5]`` in numpy's
-    legacy generator, so drawing the permutation directly consumes the same random numbers
-    (verified by the conformance test) while skipping choice()'s per-call overhead; the cheap
-    category test runs before the symbolic one.
+    legacy generator, and ``permutation(n)`` is ``shuffle(arange(n))``: shuffling a reset array
+    in place consumes the same random numbers (verified by the conformance test) while skipping
+    choice()'s and permutation()'s per-call overhead. About 7 million draws give the 1000 chains,
+    so the loop is kept lean: the cheap category test runs first, and the symbolic check walks a
+    table of (state, task) -> next state that ``next_states`` fills as the draws need it.
     """
     np.random.seed(index)
     n = len(TASK_NAMES)
-    categories = np.array([TASK_CATEGORIES[t] for t in TASK_NAMES])
+    categories = [TASK_CATEGORIES[t] for t in TASK_NAMES]
+    keys = tuple(state)
+    start = tuple(state.values())
+    transition: dict[tuple[tuple, int], tuple | None] = {}
+    base = np.arange(n)
+    draw = base.copy()
+    shuffle = np.random.shuffle
     found: list[tuple[str, ...]] = []
     while len(found) < count:
-        idx = np.random.permutation(n)[:5]
-        if len(set(categories[idx].tolist())) != 5:
+        draw[:] = base
+        shuffle(draw)
+        first = draw[:5].tolist()
+        if len({categories[i] for i in first}) != 5:
             continue
-        chain = tuple(TASK_NAMES[i] for i in idx)
-        if is_valid_chain(state, chain):
-            found.append(chain)
+        current = start
+        for i in first:
+            step = transition.get((current, i), ())
+            if step == ():
+                states = next_states(dict(zip(keys, current)), TASK_NAMES[i])
+                step = tuple(states[0].values()) if len(states) == 1 else None
+                transition[(current, i)] = step
+            if step is None:
+                break
+            current = step
+        else:
+            found.append(tuple(TASK_NAMES[i] for i in first))
     return found
+
+
+def chain_counts(num_chains: int) -> list[int]:
+    """How many chains CALVIN draws from each of the 192 start states, in their order."""
+    return [len(part) for part in np.array_split(np.arange(num_chains), len(initial_states()))]
+
+
+def calvin_shuffle(pairs: list) -> list:
+    """CALVIN's final order: the (state, chain) list shuffled under a fresh ``np.random.seed(0)``.
+
+    CALVIN draws the chains of state i in a worker process after ``np.random.seed(i)``; in the
+    parent the seed-0 state is untouched by the workers, so the shuffle starts from seed 0.
+    """
+    saved = np.random.get_state()
+    try:
+        np.random.seed(0)
+        # Shuffle an object array exactly as CALVIN shuffles its list of pairs.
+        boxed = np.empty(len(pairs), dtype=object)
+        boxed[:] = list(pairs)
+        np.random.shuffle(boxed)
+        return list(boxed)
+    finally:
+        np.random.set_state(saved)
 
 
 def evaluation_chains(num_chains: int = 1000) -> list[tuple[dict, tuple[str, ...]]]:
@@ -218,28 +260,16 @@ def evaluation_chains(num_chains: int = 1000) -> list[tuple[dict, tuple[str, ...
 
 @functools.lru_cache(maxsize=4)
 def _evaluation_chains(num_chains: int) -> tuple:
-    """CALVIN's (initial_state, 5-task chain) list, in CALVIN's order.
-
-    CALVIN draws the chains of state i in a worker process after ``np.random.seed(i)`` and then
-    shuffles the (state, chain) pairs under seed 0; in the parent the seed-0 state is untouched
-    by the workers, so the shuffle starts from a fresh ``np.random.seed(0)``.
-    """
-    states = initial_states()
-    counts = [len(part) for part in np.array_split(np.arange(num_chains), len(states))]
+    """CALVIN's (initial_state, 5-task chain) list, in CALVIN's order."""
     saved = np.random.get_state()
     try:
         pairs = []
-        for i, (state, count) in enumerate(zip(states, counts)):
+        for i, (state, count) in enumerate(zip(initial_states(), chain_counts(num_chains))):
             for chain in _chains_for_state(state, count, i):
                 pairs.append((state, chain))
-        np.random.seed(0)
-        # Shuffle an object array exactly as CALVIN shuffles its list of pairs.
-        boxed = np.empty(len(pairs), dtype=object)
-        boxed[:] = [(s, c) for s, c in pairs]
-        np.random.shuffle(boxed)
-        return tuple((dict(s), tuple(c)) for s, c in boxed)
     finally:
         np.random.set_state(saved)
+    return tuple((dict(s), tuple(c)) for s, c in calvin_shuffle(pairs))
 
 
 def fnv1_32(data: bytes, seed: int = 0) -> int:
