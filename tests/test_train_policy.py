@@ -136,10 +136,21 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
                                           (["--backbone", "cnn", "--patch-inputs", "rgb-xyz"], "needs the 'patch' backbone"),
                                           (["--fps-update", "once"], "fps_update must be one of")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
-    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args],
-                       capture_output=True, text=True)
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert r.returncode == 1 and len(lines) == 1 and problem in lines[0]
+    """In process (a subprocess per case cost 4 s of imports); test_cli_unprocessed_data below runs
+    the real command line once."""
+    import torch
+    from typer.testing import CliRunner
+
+    from el3dd_cli.main import app
+
+    threads = torch.get_num_threads()
+    try:
+        res = CliRunner().invoke(app, ["train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args])
+    finally:
+        torch.set_num_threads(threads)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.exit_code == 1 and len(lines) == 1 and problem in lines[0], res.output
+    assert not (tmp_path / "r" / "final").exists()
 
 
 def test_cli_unprocessed_data(tmp_path):
