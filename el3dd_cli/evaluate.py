@@ -110,11 +110,12 @@ def evaluate(
     if out is None:
         out = (Path(policy) / f"eval-{env}") if Path(policy).is_dir() else Path("eval") / f"{policy}-{env}"
     with progress_bar() as progress:
-        bar = progress.add_task("evaluate", total=None, info="")
+        # CALVIN's generator needs ~45 s for 1000 chains the first time (then ~/.cache/el3dd): say so meanwhile.
+        bar = progress.add_task("evaluate", total=None, info=f"drawing CALVIN's {chains} chains (cached after the first time)")
         lengths: list[int] = []
 
         def on_start(total: int, resumed: int) -> None:
-            progress.update(bar, total=total)
+            progress.update(bar, total=total, info=f"{resumed} resumed" if resumed else "")
 
         def on_chain(result: dict, extra: dict) -> None:
             lengths.append(result["success"])
