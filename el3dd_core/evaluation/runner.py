@@ -122,7 +122,7 @@ class EvalConfig:
 
 
 def cached_chains(n: int) -> list[tuple[dict, tuple]]:
-    """CALVIN's chains (about 25–45 s to draw 1000), kept in ~/.cache/el3dd after the first time."""
+    """CALVIN's chains (46 s to draw 1000 on a Zen 1 core), kept in ~/.cache/el3dd after the first time."""
     from el3dd_core.tasks.symbolic import evaluation_chains
 
     cache = Path(os.environ.get("EL3DD_CACHE", Path.home() / ".cache" / "el3dd")) / f"calvin_chains_{n}.json"
