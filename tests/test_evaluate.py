@@ -30,6 +30,19 @@ def _chain_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("EL3DD_CACHE", str(tmp_path_factory.getbasetemp() / "el3dd-cache"))
 
 
+def test_chains_read_from_the_cache_are_the_chains_drawn(tmp_path, monkeypatch):
+    # Bug (session 52): states read back from the cache had sorted keys, which changed CALVIN's block
+    # placement of every start state; an evaluation then ran other scenes than the first one on the machine.
+    monkeypatch.setenv("EL3DD_CACHE", str(tmp_path / "cache"))
+    first = evaluate(EvalConfig(policy="expert", chains=4, shard=(1, 4)), tmp_path / "drawn")
+    assert (tmp_path / "cache" / "calvin_chains_4.json").exists()
+    again = evaluate(EvalConfig(policy="expert", chains=4, shard=(1, 4)), tmp_path / "read")
+    assert first["avg_len"] == again["avg_len"]
+    assert _strip(read_chains(tmp_path / "drawn" / "chains-1-of-4.jsonl")) == _strip(read_chains(tmp_path / "read" / "chains-1-of-4.jsonl"))
+    read, drawn = runner.cached_chains(4), evaluation_chains(4)
+    assert read == list(drawn) and [list(s) for s, _ in read] == [list(s) for s, _ in drawn]
+
+
 def test_expert_reaches_long_chains_and_summary_is_calvins(tmp_path):
     s = evaluate(EvalConfig(policy="expert", chains=3), tmp_path)
     assert s["avg_len"] >= 4.0 and s["errors"] == 0

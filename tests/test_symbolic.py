@@ -6,7 +6,7 @@ import pytest
 from el3dd_core.sim import layout as L
 from el3dd_core.tasks.symbolic import (
     TASK_CATEGORIES, TASK_NAMES, _chains_for_state, apply_task, calvin_shuffle, chain_counts, evaluation_chains,
-    fnv1_32, initial_states, is_valid_chain, state_hash, state_to_scene_obs,
+    calvin_ordered, fnv1_32, initial_states, is_valid_chain, state_hash, state_to_scene_obs,
 )
 
 
@@ -80,6 +80,38 @@ def test_initial_state_mapping_matches_calvin(reference_dir):
         robot_obs, scene_obs = state_to_scene_obs(state)
         np.testing.assert_allclose(scene_obs, r["scene_obs"], atol=1e-12)
         np.testing.assert_allclose(robot_obs, ref["robot_obs"], atol=1e-12)
+
+
+def test_a_state_read_back_with_sorted_keys_is_placed_as_calvin_places_it():
+    # Bug (session 52): the chain cache is JSON with sorted keys, and CALVIN's placement seed hashes
+    # str(state.values()), so every evaluation that read its chains from the cache placed the blocks elsewhere.
+    for state in initial_states():
+        read_back = json.loads(json.dumps(state, sort_keys=True))
+        assert list(read_back) != list(state)
+        assert list(calvin_ordered(read_back)) == list(state)
+        assert state_hash(read_back) == state_hash(state)
+        for spots in (L.DESK_SPOTS, None):
+            args = () if spots is None else (spots,)
+            np.testing.assert_array_equal(state_to_scene_obs(read_back, *args)[1], state_to_scene_obs(state, *args)[1])
+
+
+def test_a_state_in_any_key_order_matches_calvins_placement(reference_dir):
+    ref = json.loads((reference_dir / "calvin_initial_states.json").read_text())
+    for r in ref["states"][::8]:
+        state = r["initial_state"]
+        for order in (sorted(state), sorted(state, reverse=True)):
+            shuffled = {k: state[k] for k in order}
+            assert state_hash(shuffled) == r["fnv1_32"]
+            np.testing.assert_allclose(state_to_scene_obs(shuffled)[1], r["scene_obs"], atol=1e-12)
+
+
+def test_a_state_that_is_not_calvins_is_refused():
+    state = dict(initial_states()[0])
+    del state["grasped"]
+    with pytest.raises(ValueError, match=r"missing keys \['grasped'\]"):
+        state_hash(state)
+    with pytest.raises(ValueError, match=r"unknown keys \['door'\]"):
+        state_to_scene_obs({**initial_states()[0], "door": "open"})
 
 
 def test_fnv1_known_values():

@@ -122,14 +122,16 @@ class EvalConfig:
 
 
 def cached_chains(n: int) -> list[tuple[dict, tuple]]:
-    """CALVIN's chains (46 s to draw 1000 on a Zen 1 core), kept in ~/.cache/el3dd after the first time."""
-    from el3dd_core.tasks.symbolic import evaluation_chains
+    """CALVIN's chains (46 s to draw 1000 on a Zen 1 core), kept in ~/.cache/el3dd after the first time.
+    The cache's JSON has sorted keys; its states come back in CALVIN's key order (``calvin_ordered``), so
+    that a chain's record is the same whether its chains were drawn or read."""
+    from el3dd_core.tasks.symbolic import calvin_ordered, evaluation_chains
 
     cache = Path(os.environ.get("EL3DD_CACHE", Path.home() / ".cache" / "el3dd")) / f"calvin_chains_{n}.json"
     try:
         data = json.loads(cache.read_text())
-        return [(s, tuple(c)) for s, c in data]
-    except (OSError, ValueError):
+        return [(calvin_ordered(s), tuple(c)) for s, c in data]
+    except (OSError, ValueError, TypeError, AttributeError):  # unreadable or not a cache of chains: draw again
         pass
     chains = evaluation_chains(n)
     try:

@@ -281,9 +281,23 @@ def fnv1_32(data: bytes, seed: int = 0) -> int:
     return h
 
 
+def calvin_ordered(state: dict) -> dict:
+    """``state`` with its keys in CALVIN's order (``STATE_VALUES``: led, lightbulb, slider, drawer, the
+    three blocks, grasped). Why: CALVIN seeds a start state's block placement with a hash of
+    ``str(state.values())``, which depends on the order of the dict's keys, and a state read back from
+    JSON written with sorted keys (as the chain cache was) would otherwise be placed differently: until
+    session 52 every evaluation that read its chains from the cache put the blocks of CALVIN's start
+    states on other spots, at other yaws, than CALVIN does."""
+    if set(state) != set(STATE_VALUES):
+        missing, extra = sorted(set(STATE_VALUES) - set(state)), sorted(set(state) - set(STATE_VALUES))
+        raise ValueError(f"not a CALVIN symbolic state: missing keys {missing}, unknown keys {extra}")
+    return {k: state[k] for k in STATE_VALUES}
+
+
 def state_hash(state: dict) -> int:
-    """CALVIN's per-state seed: pyhash fnv1_32 of ``str(state.values())`` (UTF-16-LE, seed 0)."""
-    return fnv1_32(str(state.values()).encode("utf-16-le"))
+    """CALVIN's per-state seed: pyhash fnv1_32 of ``str(state.values())`` (UTF-16-LE, seed 0), the values
+    taken in CALVIN's key order whatever the order of ``state`` (``calvin_ordered``)."""
+    return fnv1_32(str(calvin_ordered(state).values()).encode("utf-16-le"))
 
 
 @dataclass(frozen=True)
