@@ -3,7 +3,7 @@ numbers, their mean, spread and a 95 % interval, and how many chains ended at th
 
 Why: a closed loop amplifies the last bits of the arithmetic. Session 39's 76 %, 1.62 policy gave 68 %, 1.40 when
 it was evaluated again on another machine, and held to AVX2 kernels on one machine it ran a different course in
-most chains (docs/benchmarks.md, session 41). One 100-chain evaluation is one draw of what the policy does; the
+most chains (docs/desk-quality-log.md, session 41). One 100-chain evaluation is one draw of what the policy does; the
 sampling seed draws others. Their spread is the noise of one evaluation, apart from the spread between training
 seeds (`desk_seeds.py`).
 

@@ -1,7 +1,7 @@
 """One desk-quality recipe over several training seeds: each seed's CALVIN numbers, their mean, spread and a 95 %
 interval for the recipe's mean, and whether the mean meets the desk target.
 
-Why: whole tasks are learnt or not from one hour to the next (docs/benchmarks.md, session 25), so one hour
+Why: whole tasks are learnt or not from one hour to the next (docs/desk-quality-log.md, session 25), so one hour
 says little about a recipe. Three seeds of session 35's recipe gave avg len 1.23 to 1.62. A pair of hours
 on the same chains (`desk_pair.py`) asks whether two hours differ. This asks what a user who runs the recipe
 should expect.

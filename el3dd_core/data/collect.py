@@ -51,14 +51,14 @@ class CollectConfig:
         retreat that "skill" adds are left out, so the next subtask starts where the task's motion
         ended. Blocks are pushed 0.16 m instead of 0.13 (which ends 0-7 mm past CALVIN's 0.10).
         Why: policies plan keyposes to within a centimetre or two, and pushes and drawers that stop
-        just short failed (docs/benchmarks.md, session 50).
+        just short failed (docs/desk-quality-log.md, session 50).
     recoveries: the fraction of subtasks with a grasp (lift, rotate, unstack, drawer, slider, switch)
         whose expert first misses it: goes down 2-5 cm beside the grasp, closes (on nothing or an edge), then
         opens, backs off and does the task. The miss is recorded but outside the annotation, which
         starts on the closed, empty gripper, so a policy trained on the annotations learns the
         recovery and not the miss. Why: evaluated desk policies miss grasps by a few centimetres and
         then pull with an empty gripper for the rest of the subtask, a state their demonstrations
-        never show (docs/benchmarks.md, session 22). 0 = none (the data of earlier versions).
+        never show (docs/desk-quality-log.md, session 22). 0 = none (the data of earlier versions).
     """
 
     episodes: int

@@ -49,7 +49,7 @@ class DatasetConfig:
         sentences, ``paraphrases.json`` written by preprocess). Why: a segment was recorded with one
         sentence, so with "recorded" a task's samples see only the few sentences its segments drew,
         and a desk policy solved 13 of 40 first subtasks given a training sentence but 2 of 40 given
-        the held-out one (docs/benchmarks.md, session 15): it had learnt the sentences, not the task.
+        the held-out one (docs/desk-quality-log.md, session 15): it had learnt the sentences, not the task.
     rotation_target: "relative" (3DDA), "world" or "yaw-relative": the frame of the targets' rotations
         (``PolicyConfig.rotation_target``).
     model_image_size: the policy's input side (``PolicyConfig.image_size``): images and points are

@@ -100,7 +100,7 @@ def paced_indices(tcp: np.ndarray, xyz: np.ndarray, euler: np.ndarray, pace: flo
     among them, as the plan's path needs at that speed (and at ``RAD_PER_METRE`` times it in rotation).
     Why: a plan is P poses whether it spans 20 cm or 2 mm, so one pose per step spends P steps on a
     plan to a keypose the demonstrations reached in one or two; on the desk, policies ran out of the
-    step budget creeping (docs/benchmarks.md, desk quality, session 17).
+    step budget creeping (docs/desk-quality-log.md, session 17).
     """
     n = len(xyz)
     if pace is None or n == 0:

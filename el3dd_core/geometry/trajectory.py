@@ -46,7 +46,7 @@ def keyposes(tcp_pos: np.ndarray, gripper_open: np.ndarray, top_fraction: float 
     a policy is queried in at the start of every subtask) is trained to move to the commanded pose
     one or two steps on. On the 200-episode desk set, 307 of 862 segments had their first keypose
     at frame 1 and 208 at frame 2. "gap" made desk policies' first plans as long as the expert's
-    first move, but not their closed loop better (docs/benchmarks.md, desk quality, session 12),
+    first move, but not their closed loop better (docs/desk-quality-log.md, session 12),
     so 3DDA's rule stays the default. Gripper changes are keyposes at any frame: they are events.
     """
     if start not in KEYPOSE_STARTS:

@@ -49,7 +49,7 @@ class PolicyConfig:
         same pixel offset points another way on the table after a yaw; the world offsets say it
         directly, and also carry the patch's 3D shape (a block's top against the table 5 cm below).
         It costs one wider linear layer (a desk-cpu step about the same time). Measured over the desk
-        hour it is worse: 37 % success@1 against 52 % for "rgb" beside it (docs/benchmarks.md, session
+        hour it is worse: 37 % success@1 against 52 % for "rgb" beside it (docs/desk-quality-log.md, session
         32), so both presets keep "rgb". Configs saved before the field existed load as "rgb".
     fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
     position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
@@ -80,7 +80,7 @@ class PolicyConfig:
         orientation; positions stay relative to the gripper either way). Why "world": the desk expert
         holds the hand level, so relative targets teach "keep the current tilt"; a policy whose hand
         tilted during one subtask kept the tilt into the next and closed on a knob's edge
-        (docs/benchmarks.md, session 41). "yaw-relative": the world's roll and pitch, the yaw relative
+        (docs/desk-quality-log.md, session 41). "yaw-relative": the world's roll and pitch, the yaw relative
         to the gripper's (``geometry.trajectory.rotations_from_relative``): level like "world", without
         the desk's absolute yaw, most of the world targets' rotation variance; the ``desk-cpu``
         preset's since session 45. A latent policy's VAE must be trained on the same frame.
@@ -113,7 +113,7 @@ class PolicyConfig:
         dependence on the step goes. Configs saved before the field existed load as "per-step".
         The ``desk-cpu`` preset uses "per-observation": with 8 noise draws, two desk hours of two
         training seeds solved 45 % and 44 % of CALVIN's 100 first subtasks against 34 % for
-        "per-step" with 4 (docs/benchmarks.md, sessions 24 and 26); ``3dda-calvin`` keeps 3DDA's.
+        "per-step" with 4 (docs/desk-quality-log.md, sessions 24 and 26); ``3dda-calvin`` keeps 3DDA's.
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
