@@ -56,6 +56,12 @@ def exact_mcnemar(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * sum(comb(m, k) for k in range(min(only_a, only_b) + 1)) / 2 ** m)
 
 
+def significant(p: float, digits: int = 2) -> float:
+    """``p`` to ``digits`` significant figures. Why not ``round(p, 4)``: a strong difference (42 chains
+    against 9 gives 3.4e-06) came out as 0.0, a p-value no test can give."""
+    return float(f"{p:.{digits}g}")
+
+
 def side(config: dict, records: list[dict]) -> dict:
     """One evaluation over the common chains: CALVIN's numbers (``summarize``) and the late successes."""
     s = summarize(records, config)
@@ -91,7 +97,7 @@ def pair(a: tuple[dict, dict[int, dict]], b: tuple[dict, dict[int, dict]]) -> di
     only_b = sum(y >= 1 > x for x, y in zip(sa, sb))
     return {"chains": len(common), "A": side(ca, [ra[i] for i in common]), "B": side(cb, [rb[i] for i in common]),
             "first_only_A": only_a, "first_only_B": only_b, "both": sum(x >= 1 and y >= 1 for x, y in zip(sa, sb)),
-            "exact_mcnemar_p": round(exact_mcnemar(only_a, only_b), 4), "same_course": same_course(ra, rb, common)}
+            "exact_mcnemar_p": significant(exact_mcnemar(only_a, only_b)), "same_course": same_course(ra, rb, common)}
 
 
 def main() -> None:

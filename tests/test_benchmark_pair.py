@@ -40,6 +40,17 @@ def test_exact_mcnemar_matches_the_binomial_by_hand(bench):
     assert bench.exact_mcnemar(6, 1) == bench.exact_mcnemar(1, 6)
 
 
+def test_a_small_p_value_is_reported_in_significant_figures_not_as_zero(bench, tmp_path):
+    """Session 55's bug: the report rounded p to 4 decimals, so 42 chains solved by A alone against 9 by B
+    (p = 3.4e-06) read as p = 0.0."""
+    a = _evaluation(tmp_path / "a", {i: 1 if i < 42 else 0 for i in range(51)})
+    b = _evaluation(tmp_path / "b", {i: 0 if i < 42 else 1 for i in range(51)})
+    r = bench.pair(bench.read_evaluation(a), bench.read_evaluation(b))
+    assert (r["first_only_A"], r["first_only_B"]) == (42, 9)
+    assert r["exact_mcnemar_p"] == 3.4e-06 and r["exact_mcnemar_p"] == pytest.approx(bench.exact_mcnemar(42, 9), rel=0.02)
+    assert bench.significant(0.23951) == 0.24 and bench.significant(1.0) == 1.0
+
+
 def test_pairs_by_chain_index_over_the_common_chains(bench, tmp_path):
     a = _evaluation(tmp_path / "a", {0: 2, 1: 0, 2: 1, 3: 0})
     b = _evaluation(tmp_path / "b", {2: 0, 0: 1, 1: 3})  # chain 3 not finished: left out
