@@ -97,7 +97,7 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
                      "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
                      "--observations", args.observations, "--instructions", args.instructions,
                      "--noise-draws", str(args.noise_draws), "--instruction-noise", str(args.instruction_noise),
-                     "--compile", args.compile, "--seed", str(args.train_seed)]
+                     "--compile", args.compile, "--seed", str(args.train_seed), "--augment", args.augment]
             + (["--backbone", args.backbone] if args.backbone else [])
             + (["--value-position", args.value_position] if args.value_position else [])
             + (["--fps-update", args.fps_update] if args.fps_update else [])
@@ -173,6 +173,8 @@ def main() -> None:
                     help="train-ldm --instruction-noise of both policies (noise on the instruction vectors, relative norm).")
     ap.add_argument("--noise-draws", type=int, default=1,
                     help="train-ldm --noise-draws of both policies (diffusion steps per observation and step).")
+    ap.add_argument("--augment", default="none", choices=("none", "rescale"),
+                    help="train-ldm --augment of both policies (rescale: 3DDA's joint rescale of images and points).")
     ap.add_argument("--compile", default="eager", choices=COMPILE_MODES,
                     help="train-ldm --compile of both policies (torch.compile of the training step).")
     ap.add_argument("--training", default="together", choices=("together", "in-turn"),
@@ -239,7 +241,7 @@ def main() -> None:
               "train_seed": args.train_seed,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
               "instructions": args.instructions, "noise_draws": args.noise_draws, "instruction_noise": args.instruction_noise,
-              "compile": args.compile,
+              "compile": args.compile, "augment": args.augment,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "plan_pace": args.plan_pace, "sampler": args.sampler, "backbone": args.backbone or preset("desk-cpu").backbone,
               "value_position": args.value_position or preset("desk-cpu").value_position,

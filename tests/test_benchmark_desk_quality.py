@@ -47,7 +47,7 @@ def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, mo
                               observations="mixed", instructions="paraphrases", noise_draws=8, compile="eager",
                               instruction_noise=0.4, train_seed=3, backbone=None, value_position=None, fps_update="per-observation",
                               proprio="pose-width", token_stride=4, fps_factor=16,
-                              patch_inputs="rgb-xyz", rotation_target="world")
+                              patch_inputs="rgb-xyz", rotation_target="world", augment="rescale")
     el3dd = bench.train_command(args, "el3dd", ["el3dd"])
     base = bench.train_command(args, "baseline", ["el3dd"])
     for cmd in (el3dd, base):
@@ -58,6 +58,7 @@ def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, mo
         assert cmd[cmd.index("--token-stride") + 1] == "4" and cmd[cmd.index("--fps-factor") + 1] == "16"
         assert cmd[cmd.index("--patch-inputs") + 1] == "rgb-xyz"
         assert cmd[cmd.index("--rotation-target") + 1] == "world"
+        assert cmd[cmd.index("--augment") + 1] == "rescale"
         assert "--resume" not in cmd
     assert el3dd[el3dd.index("--vae") + 1] == str(tmp_path / "vae") and "--vae" not in base
     (tmp_path / "el3dd").mkdir()

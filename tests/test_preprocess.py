@@ -275,6 +275,27 @@ def test_augmentation_varies_by_round_and_repeats_within_one(processed):
     assert any(not torch.equal(a, o) for o in others)  # a new round draws a new rescale
 
 
+def test_augmented_samples_from_the_memory_cache_equal_those_read_from_disk(processed):
+    """The memory cache keeps frames as observed and the rescale runs on a copy at every draw: a hit
+    gives the sample a miss gives for the same (index, round), new rounds still draw new rescales,
+    and the kept frame stays un-augmented."""
+    _, dst, _ = processed
+    cached = EpisodeDataset(dst, DatasetConfig(augment="rescale", memory_cache_gb=1))
+    uncached = EpisodeDataset(dst, DatasetConfig(augment="rescale"))
+    plain = EpisodeDataset(dst, DatasetConfig())
+    draws = []
+    for r in (0, 1, 2, 0):  # round 0 again: a hit
+        cached.augment_round = uncached.augment_round = r
+        hit_or_miss, read = cached[0], uncached[0]
+        torch.testing.assert_close(hit_or_miss["rgb"], read["rgb"], rtol=0, atol=0)
+        torch.testing.assert_close(hit_or_miss["pcd"], read["pcd"], rtol=0, atol=0)
+        draws.append(hit_or_miss["rgb"])
+    assert cached.memory_cached[0] == 1
+    assert any(not torch.equal(draws[0], d) for d in draws[1:3])
+    kept_rgb = next(iter(cached._memory.values()))[0]
+    torch.testing.assert_close(kept_rgb, plain[0]["rgb"], rtol=0, atol=0)
+
+
 def test_small_file_pool_closes_files_and_gives_the_same_samples(processed):
     """Datasets with more files than the descriptor limit allows read through a small pool of open
     files; evicted files are closed (the cheap way) and reopened, and samples do not change."""
@@ -362,8 +383,6 @@ def test_memory_cache_gives_the_same_samples_within_its_budget(processed, tiny_r
     feats = EpisodeDataset(dst, DatasetConfig(feature_cache=trunk.backbone_id, memory_cache_gb=1))
     first = feats[1]["features"]["res3"].clone()
     assert torch.equal(feats[1]["features"]["res3"], first) and feats.memory_cached[0] == 1
-    with pytest.raises(ValueError, match="un-augmented"):
-        DatasetConfig(memory_cache_gb=1, augment="rescale")
     with pytest.raises(ValueError, match="memory_cache_gb"):
         DatasetConfig(memory_cache_gb=-1)
 

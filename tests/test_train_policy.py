@@ -120,7 +120,6 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
                                           (["--augment", "flip"], "augment must be"),
                                           (["--lr-schedule", "step"], "lr_schedule must be"),
                                           (["--warmup-steps", "1000", "--steps", "10"], "warmup_steps must be"),
-                                          (["--memory-cache-gb", "1", "--augment", "rescale"], "memory cache"),
                                           (["--memory-cache-gb", "-1"], "memory_cache_gb must be"),
                                           (["--rotary-scale", "0"], "rotary_scale must be"),
                                           (["--token-stride", "2"], "token_stride must be"),
@@ -210,6 +209,17 @@ def test_memory_cache_trains_the_same_weights(h5data, tmp_path):
 
 def test_resume_is_bit_exact_with_augmentation(h5data, tmp_path):
     _resumed_equals_uninterrupted(h5data, tmp_path, augment="rescale", val_every=0)
+
+
+def test_augmentation_trains_the_same_weights_with_the_memory_cache(h5data, tmp_path):
+    """The cache keeps frames as observed and the rescale is drawn afterwards, so an augmented run
+    with the cache is the run without it, bit for bit (and resumes the same)."""
+    cached = _resumed_equals_uninterrupted(h5data, tmp_path / "cached", augment="rescale", val_every=0, memory_cache_gb=1)
+    plain = train(h5data, tmp_path / "plain", _cfg(augment="rescale", val_every=0), policy_config=PolicyConfig(**TINY))
+    b = load_file(str(tmp_path / "plain" / "final" / "model.safetensors"))
+    assert plain["step"] == 4
+    for k in cached:
+        assert torch.equal(cached[k], b[k]), k
 
 
 def test_frame_observations_give_every_frame_a_sample(h5data):

@@ -60,8 +60,8 @@ class DatasetConfig:
     memory_cache_gb: keep the finished images and points of up to this many GB of samples in RAM
         (0 = off), so that each sample is read, decompressed and lifted once rather than once per
         draw: the training loop reads on its own thread, and on a 2-core machine that is about a
-        fifth of a desk-cpu step. Samples past the budget are read as usual. Needs augment "none"
-        (augmented samples differ at every draw). Under torchrun every process keeps its own.
+        fifth of a desk-cpu step. Samples past the budget are read as usual. The cache keeps frames
+        as observed; ``augment`` rescales a copy at every draw. Under torchrun every process keeps its own.
     """
 
     cameras: tuple[str, ...] = ("static", "gripper")
@@ -89,9 +89,6 @@ class DatasetConfig:
             raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
             raise ValueError(f"memory_cache_gb must be >= 0, got {self.memory_cache_gb}")
-        if self.memory_cache_gb and self.augment != "none":
-            raise ValueError("the memory cache keeps un-augmented samples: use augment='none' with it, "
-                             "or set memory_cache_gb to 0")
         if self.feature_cache and self.augment != "none":
             raise ValueError("the feature cache holds features of un-augmented images: use augment='none' with it, "
                              "or train without the cache")
@@ -258,7 +255,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
         return rgb, pts[0, :, lo:hi, lo:hi]
 
     def _rescale(self, rgb: torch.Tensor, pts: torch.Tensor, rng: np.random.Generator):
-        """3DDA's augmentation: the same random rescale of RGB and points, cropped/padded back."""
+        """3DDA's augmentation: the same random rescale of RGB and points, cropped/padded back. It runs
+        at the model's input size, after the memory cache, so that an augmented hour keeps the cache
+        (a hit costs a copy and two small interpolations instead of a read, a decode and a lift)."""
         n, _, h, w = rgb.shape
         s = rng.uniform(*self.cfg.rescale_range)
         nh, nw = max(8, int(round(h * s))), max(8, int(round(w * s)))
@@ -309,11 +308,11 @@ class EpisodeDataset(torch.utils.data.Dataset):
                                   None if kept[2] is None else {k: v.clone() for k, v in kept[2].items()})
         else:
             rgb, pts, features = self._observation(data, small, s)
-            if self.cfg.augment == "rescale":
-                rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
             rgb, pts = self._to_model_size(rgb, pts)
-            if self.cfg.augment == "none" and self._memory_limit:
+            if self._memory_limit:
                 self._keep((fi, s), rgb, pts, features)
+        if self.cfg.augment == "rescale":  # after the cache, which keeps the frame as observed
+            rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
         if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
             j = small["targets"][s]
             tg = {k: v[j] for k, v in small["target_arrays"].items()}

@@ -121,8 +121,6 @@ class TrainConfig:
             raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
             raise ValueError(f"memory_cache_gb must be >= 0, got {self.memory_cache_gb}")
-        if self.memory_cache_gb and self.augment != "none":
-            raise ValueError("the memory cache keeps un-augmented samples: it cannot be used with augment 'rescale'")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
         if self.lr <= 0:
