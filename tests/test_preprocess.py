@@ -263,6 +263,22 @@ def test_workers_give_the_same_files(processed, tmp_path):
         np.testing.assert_array_equal(a["rgb_gripper"][:], b["rgb_gripper"][:])
 
 
+def test_a_shrinking_rescale_pads_by_reflection_not_with_points_at_the_origin(processed):
+    """3DDA pads a shrunk image by reflection; zeros would add points at (0, 0, 0) that no camera saw."""
+    _, dst, _ = processed
+    ds = EpisodeDataset(dst, DatasetConfig(augment="rescale", rescale_range=(0.75, 0.75)))
+    plain = EpisodeDataset(dst, DatasetConfig())
+    a, b = ds[0], plain[0]
+    assert a["pcd"].shape == b["pcd"].shape
+    seen = b["pcd"].flatten(2)
+    assert (a["pcd"].abs().sum(1) > 0).all() == (b["pcd"].abs().sum(1) > 0).all()
+    lo, hi = seen.amin(-1)[..., None, None], seen.amax(-1)[..., None, None]
+    assert ((a["pcd"] >= lo) & (a["pcd"] <= hi)).all()  # every point, padded ones too, within what the camera saw
+    h = a["rgb"].shape[-1]
+    edge = int(round(h * 0.75))
+    torch.testing.assert_close(a["rgb"][..., edge, :edge], a["rgb"][..., edge - 2, :edge])  # the row past the edge mirrors
+
+
 def test_augmentation_varies_by_round_and_repeats_within_one(processed):
     _, dst, _ = processed
     ds = EpisodeDataset(dst, DatasetConfig(augment="rescale"))

@@ -266,8 +266,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if s >= 1:
             y, x = int(rng.integers(nh - h + 1)), int(rng.integers(nw - w + 1))
             return rgb[..., y : y + h, x : x + w], pts[..., y : y + h, x : x + w]
+        # Reflected, as 3DDA pads: zeros would put a wall of fake points at the world's origin.
         pad = (0, w - nw, 0, h - nh)
-        return F.pad(rgb, pad), F.pad(pts, pad)
+        return F.pad(rgb, pad, mode="reflect"), F.pad(pts, pad, mode="reflect")
 
     def _observation(self, data: dict, small: dict, s: int):
         """(rgb (n_cam, 3, h, w) or None, points (n_cam, 3, h, w), cached features or None) of frame s."""
