@@ -277,6 +277,8 @@ def test_a_shrinking_rescale_pads_by_reflection_not_with_points_at_the_origin(pr
     h = a["rgb"].shape[-1]
     edge = int(round(h * 0.75))
     torch.testing.assert_close(a["rgb"][..., edge, :edge], a["rgb"][..., edge - 2, :edge])  # the row past the edge mirrors
+    with pytest.raises(ValueError, match="rescale_range must be"):
+        DatasetConfig(augment="rescale", rescale_range=(0.4, 1.0))  # a pad longer than the shrunk image cannot reflect
 
 
 def test_augmentation_varies_by_round_and_repeats_within_one(processed):

@@ -99,8 +99,8 @@ class DatasetConfig:
             raise ValueError(f"crop {self.crop} does not fit in resize {self.resize}")
         if self.augment not in ("none", "rescale"):
             raise ValueError(f"augment must be 'none' or 'rescale', got {self.augment!r}")
-        if not 0 < self.rescale_range[0] <= self.rescale_range[1]:
-            raise ValueError(f"bad rescale_range {self.rescale_range}")
+        if not 0.5 < self.rescale_range[0] <= self.rescale_range[1]:  # a reflected pad must be shorter than the image
+            raise ValueError(f"rescale_range must be (lo, hi) with 0.5 < lo <= hi, got {self.rescale_range}")
         if self.observations not in OBSERVATIONS:
             raise ValueError(f"observations must be one of {', '.join(OBSERVATIONS)}; got {self.observations!r}")
         if self.num_poses < 3:
