@@ -310,6 +310,8 @@ def test_augmented_samples_from_the_memory_cache_equal_those_read_from_disk(proc
         draws.append(hit_or_miss["rgb"])
     assert cached.memory_cached[0] == 1
     assert any(not torch.equal(draws[0], d) for d in draws[1:3])
+    drawn = cached[0]
+    drawn["rgb"].zero_(), drawn["pcd"].zero_()  # a caller's in-place change of an augmented hit stays its own
     kept_rgb = next(iter(cached._memory.values()))[0]
     torch.testing.assert_close(kept_rgb, plain[0]["rgb"], rtol=0, atol=0)
 

@@ -304,7 +304,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
         small, data = self._small[fi], self._datasets[fi]
         robot = small["robot_obs"]
         kept = self._memory.get((fi, s))
-        if kept is not None:  # copies: a caller changing a sample in place must not change the cache
+        if kept is not None and self.cfg.augment == "rescale":  # the rescale below writes new tensors: no copy needed
+            rgb, pts, features = kept
+        elif kept is not None:  # copies: a caller changing a sample in place must not change the cache
             rgb, pts, features = (None if kept[0] is None else kept[0].clone(), kept[1].clone(),
                                   None if kept[2] is None else {k: v.clone() for k, v in kept[2].items()})
         else:
