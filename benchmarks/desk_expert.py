@@ -26,8 +26,9 @@ SETUP = {"place_in_slider": ["lift_{c}_block_table"], "place_in_drawer": ["lift_
          **{f"lift_{c}_block_drawer": ["lift_{c}_block_table", "place_in_drawer"] for c in ("red", "blue", "pink")}}
 
 
-def trial(env: DeskEnv, task: str, rng: np.random.Generator) -> bool | None:
-    """True/False for the task; None when the set-up before it failed."""
+def start_state(task: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """A random CALVIN start state where ``task`` applies after its set-up (block yaws redrawn):
+    (robot_obs, scene_obs, the set-up tasks the expert runs first)."""
     setup = SETUP.get(task, [])
     candidates = []
     for s in initial_states():
@@ -51,6 +52,12 @@ def trial(env: DeskEnv, task: str, rng: np.random.Generator) -> bool | None:
     robot_obs, scene_obs = state_to_scene_obs(state, L.DESK_SPOTS)
     for i in range(3):
         scene_obs[11 + 6 * i] = rng.uniform(np.pi / 2 - np.pi / 8, np.pi / 2 + np.pi / 8)
+    return robot_obs, scene_obs, prefix
+
+
+def trial(env: DeskEnv, task: str, rng: np.random.Generator) -> bool | None:
+    """True/False for the task; None when the set-up before it failed."""
+    robot_obs, scene_obs, prefix = start_state(task, rng)
     env.reset(robot_obs, scene_obs)
     expert = Expert(env)
     for t in prefix:

@@ -47,6 +47,11 @@ def rollout(env, agent, state: dict, task: str, instruction: str, seed: tuple, b
 
     robot_obs, scene_obs = state_to_scene_obs(state, env.spots)
     env.reset(robot_obs, scene_obs)
+    return run_subtask(env, agent, task, instruction, seed, budget)
+
+
+def run_subtask(env, agent, task: str, instruction: str, seed: tuple, budget: int) -> dict:
+    """One subtask from wherever ``env`` is now, until the oracle sees it done or ``budget`` steps."""
     agent.reset(task, instruction, seed)
     start = env.task_state()
     tcp0 = env.sim.robot_obs()[:3].copy()
