@@ -257,7 +257,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
     def _rescale(self, rgb: torch.Tensor, pts: torch.Tensor, rng: np.random.Generator):
         """3DDA's augmentation: the same random rescale of RGB and points, cropped/padded back. It runs
         at the model's input size, after the memory cache, so that an augmented hour keeps the cache
-        (a hit costs a copy and two small interpolations instead of a read, a decode and a lift)."""
+        (a hit costs two small interpolations, which write new tensors, instead of a read, a decode and a lift)."""
         n, _, h, w = rgb.shape
         s = rng.uniform(*self.cfg.rescale_range)
         nh, nw = max(8, int(round(h * s))), max(8, int(round(w * s)))
