@@ -217,7 +217,7 @@ def train_ldm(
                                              "gripper's); --vae must be trained with the same; default: the preset's."),
     augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
-                                          help="Keep up to this many GB of read training samples in RAM (0: off; not with --augment rescale)."),
+                                          help="Keep up to this many GB of read training samples in RAM (0: off; --augment rescale rescales a copy at each draw)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its latest checkpoint."),
 ) -> None:
