@@ -9,10 +9,13 @@ from el3dd_core.policy.layers import farthest_point_sampling
 from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
 
 
+LAYOUTS = ["compact", "3dda"]
+
+
 def _tiny(**kw) -> PolicyConfig:
     base = dict(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_dim=16, text_tokens=4,
                 num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
-                num_branch_layers=1, fps_factor=4)
+                num_branch_layers=1, fps_factor=4, layout="compact")
     base.update(kw)
     return PolicyConfig(**base)
 
@@ -33,30 +36,33 @@ def _predict(model, batch, seed=0):
     return model.sample(inp, torch.Generator().manual_seed(seed))
 
 
-def test_shapes_and_loss():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_shapes_and_loss(layout):
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny())
+    m = DiffuserActor(_tiny(layout=layout))
     out = m.compute_loss(_batch(), "text", torch.Generator().manual_seed(0))
     assert set(out) == {"loss", "pos", "rot", "open"} and torch.isfinite(out["loss"])
     pred = _predict(m.eval(), _batch())
     assert pred["xyz"].shape == (2, 19, 3) and pred["rotation_6d"].shape == (2, 19, 6) and pred["open"].shape == (2, 19)
 
 
-def test_translating_scene_and_gripper_leaves_prediction_unchanged():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_translating_scene_and_gripper_leaves_prediction_unchanged(layout):
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny()).eval()
+    m = DiffuserActor(_tiny(layout=layout)).eval()
     a = _predict(m, _batch(shift=0.0))
     b = _predict(m, _batch(shift=0.25))
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-4, rtol=1e-4)
 
 
-def test_pose_proprio_sees_the_gripper_state():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_pose_proprio_sees_the_gripper_state(layout):
     """proprio "pose" feeds the gripper's world pose and open state: changing the open state changes
     the plan (with "position" it cannot, the model never sees it)."""
     torch.manual_seed(0)
     for proprio, differs in (("pose", True), ("position", False)):
-        m = DiffuserActor(_tiny(proprio=proprio))
+        m = DiffuserActor(_tiny(proprio=proprio, layout=layout))
         for p in m.parameters():  # AdaLN starts at zero: perturb it so that the signal matters
             p.data.add_(torch.randn_like(p) * 0.05)
         m.eval()
@@ -93,9 +99,10 @@ def test_pose_width_proprio_refuses_a_state_without_the_width():
         _tiny(proprio="width")
 
 
-def test_save_load_round_trip(tmp_path):
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_save_load_round_trip(tmp_path, layout):
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny()).eval()
+    m = DiffuserActor(_tiny(layout=layout)).eval()
     m.save_pretrained(tmp_path / "ckpt")
     assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["architecture"] == "DiffuserActor"
     m2 = DiffuserActor.from_pretrained(tmp_path / "ckpt")
@@ -127,12 +134,13 @@ def _sample_prediction():
                 rotation_scheduler=SchedulerConfig(beta_schedule="squaredcos_cap_v2", prediction_type="sample"))
 
 
-@pytest.mark.parametrize("fps_update", ["per-step", pytest.param("per-observation", marks=pytest.mark.slow)])
-def test_tiny_batch_is_overfit_to_near_zero_loss(fps_update):
+@pytest.mark.parametrize("fps_update,layout", [("per-step", "compact"), ("per-step", "3dda"),
+                                               pytest.param("per-observation", "compact", marks=pytest.mark.slow)])
+def test_tiny_batch_is_overfit_to_near_zero_loss(fps_update, layout):
     """Two samples, 600 steps: the loss falls to a few % of its start and sampled trajectories
     land within millimetres of the targets (sample prediction, as desk-cpu trains)."""
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny(embedding_dim=48, fps_update=fps_update, **_sample_prediction()))
+    m = DiffuserActor(_tiny(embedding_dim=48, fps_update=fps_update, layout=layout, **_sample_prediction()))
     batch = _batch(b=2)
     batch["trajectory_open"] = torch.tensor([0.0, 1.0]).view(2, 1, 1).expand(2, 19, 1)  # one closes, one opens
     opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
@@ -151,8 +159,9 @@ def test_tiny_batch_is_overfit_to_near_zero_loss(fps_update):
     final = mean_loss()
     pred = _predict(m.eval(), batch)
     err_mm = (pred["xyz"] - batch["trajectory"][..., :3]).norm(dim=-1).mean().item() * 1000
-    assert final < 0.05 * first, (first, final)  # measured: 9.6 -> 0.28
-    assert err_mm < 5.0, err_mm  # measured 3.5 mm; the targets spread ~ 85 mm around the gripper
+    # measured: 9.6 -> 0.28 compact; 11.9 -> 0.62 with 3DDA's blocks, whose language layers train with dropout 0.1
+    assert final < (0.05 if layout == "compact" else 0.08) * first, (first, final)
+    assert err_mm < (5.0 if layout == "compact" else 10.0), err_mm  # measured 3.5 and 6.6 mm; the targets spread ~ 85 mm
     assert ((pred["open"] > 0.5).float() == batch["trajectory_open"][..., 0]).all()
 
 
@@ -350,9 +359,10 @@ def test_farthest_point_sampling_picks_what_the_direct_distances_pick():
         assert got.shape == (6, min(k, n)) and all(len(set(r.tolist())) == min(k, n) for r in got)
 
 
-def test_cached_context_keys_values_change_nothing():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_cached_context_keys_values_change_nothing(layout):
     torch.manual_seed(0)
-    m = DiffuserActor(_tiny()).eval()
+    m = DiffuserActor(_tiny(layout=layout)).eval()
     batch = _batch()
     inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
     with torch.no_grad():
@@ -612,3 +622,72 @@ def test_fps_update_per_observation_is_translation_invariant_and_round_trips(tmp
     assert PolicyConfig.from_dict(saved).fps_update == "per-step"
     with pytest.raises(ValueError, match="fps_update must be one of 'per-step', 'per-observation'"):
         _tiny(fps_update="once")
+
+
+def test_3dda_layout_never_mixes_the_samples_of_a_batch():
+    """3DDA's own denoiser mixes the language tokens of a batch's samples (above batch size 1);
+    el3dd's 3DDA layout gives each sample of a batch what it gives that sample alone."""
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(layout="3dda")).eval()
+    for p in m.parameters():  # AdaLN starts at zero: perturb it so that every path matters
+        p.data.add_(torch.randn_like(p) * 0.05)
+    batch = _batch(b=2)
+    inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
+    x, t = torch.randn(2, 19, 9), torch.tensor([3, 17])
+    with torch.no_grad():
+        ctx, lang, mask = m.encode(inp)
+        both = m.denoiser(x, t, ctx, lang, mask)
+        for i in range(2):
+            one = {k: v for k, v in inp.items()}
+            one = {k: (v[i:i + 1] if isinstance(v, torch.Tensor) else v) for k, v in one.items()}
+            c1, l1, m1 = m.encode(one)
+            alone = m.denoiser(x[i:i + 1], t[i:i + 1], c1, l1, m1)
+            for a, b in zip(both, alone):
+                torch.testing.assert_close(a[i:i + 1], b, atol=1e-5, rtol=1e-5)
+
+
+def test_history_reads_the_last_poses_relative_to_the_current_one():
+    """``history`` H: the proprio queries sit at the last H gripper positions, the current (last)
+    one is the origin of every relative coordinate; fewer poses than H is refused."""
+    torch.manual_seed(0)
+    m = DiffuserActor(_tiny(layout="3dda", history=3)).eval()
+    for p in m.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    batch = _batch(b=1)
+    now = batch["curr_gripper"][:, -1:]
+    past = now.clone()
+    past[..., 0] -= 0.05
+    older = torch.cat([past - 0.0, past, now], 1)
+    inp = m.prepare_inputs(batch["pcd"], older, batch["text"], rgb=batch["rgb"])
+    torch.testing.assert_close(inp["gripper_history"][0, -1], m.normalize_pos(torch.zeros(3)))
+    torch.testing.assert_close(m.unnormalize_pos(inp["gripper_history"][0, 0]), torch.tensor([-0.05, 0.0, 0.0]))
+    same = torch.cat([now, now, now], 1)
+    a = m.sample(m.prepare_inputs(batch["pcd"], older, batch["text"], rgb=batch["rgb"]), torch.Generator().manual_seed(0))
+    b = m.sample(m.prepare_inputs(batch["pcd"], same, batch["text"], rgb=batch["rgb"]), torch.Generator().manual_seed(0))
+    assert not torch.allclose(a["xyz"], b["xyz"])  # the past poses are read
+    with pytest.raises(ValueError, match="3 gripper poses"):
+        m.prepare_inputs(batch["pcd"], now, batch["text"], rgb=batch["rgb"])
+    with pytest.raises(ValueError, match="layout '3dda'"):
+        _tiny(history=3)
+
+
+def test_layout_is_validated_and_old_configs_load_as_compact(tmp_path):
+    with pytest.raises(ValueError, match="layout must be one of"):
+        _tiny(layout="big")
+    with pytest.raises(ValueError, match="need layout 'compact'"):
+        _tiny(layout="3dda", fps_update="per-observation")
+    assert preset("3dda-calvin").layout == "3dda" and preset("desk-cpu").layout == "compact"
+    d = _tiny().to_dict()
+    del d["layout"]
+    assert PolicyConfig.from_dict(d).layout == "compact"
+
+
+def test_3dda_layout_keeps_n_over_factor_fps_tokens_and_the_compact_one_rounds_up():
+    torch.manual_seed(0)
+    batch = _batch(b=1)
+    for layout, want in (("3dda", 32 // 3), ("compact", -(-32 // 3))):  # 2 cameras x 4 x 4 tokens
+        m = DiffuserActor(_tiny(layout=layout, fps_factor=3)).eval()
+        inp = m.prepare_inputs(batch["pcd"], batch["curr_gripper"], batch["text"], batch["text_mask"], batch["rgb"])
+        with torch.no_grad():
+            ctx, _, _ = m.encode(inp)
+        assert ctx["scene"].shape[1] == 32 and ctx["fps_pos"].shape[1] == want, layout

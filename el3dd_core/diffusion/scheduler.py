@@ -93,8 +93,9 @@ class NoiseScheduler:
         return x if r is None else x.clamp(-r, r)
 
     def step(self, model_output: torch.Tensor, t: int, sample: torch.Tensor,
-             generator: torch.Generator | None = None) -> torch.Tensor:
-        """x_t -> x_{t-step_ratio} (one reverse step)."""
+             generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """x_t -> x_{t-step_ratio} (one reverse step). ``noise``: the step's standard normal draw, given
+        (to replay a recorded run) instead of drawn with ``generator``."""
         t = int(t)
         prev = t - self.step_ratio
         ac = self.alphas_cumprod
@@ -114,14 +115,14 @@ class NoiseScheduler:
             mean = (a_prev.sqrt() * beta_t / b_t) * x0 + (alpha_t.sqrt() * b_prev / b_t) * sample
             if t > 0:
                 var = torch.clamp(b_prev / b_t * beta_t, min=1e-20)
-                noise = seeded_randn(sample.shape, generator, sample)
+                noise = seeded_randn(sample.shape, generator, sample) if noise is None else noise
                 mean = mean + var.sqrt() * noise
             return mean
         var = (b_prev / b_t) * (1 - a_t / a_prev)
         std = self.cfg.eta * var.sqrt()
         out = a_prev.sqrt() * x0 + (1 - a_prev - std**2).sqrt() * eps
         if self.cfg.eta > 0:
-            noise = seeded_randn(sample.shape, generator, sample)
+            noise = seeded_randn(sample.shape, generator, sample) if noise is None else noise
             out = out + std * noise
         return out
 

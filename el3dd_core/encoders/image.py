@@ -42,6 +42,9 @@ class ClipResNetTrunk(torch.nn.Module):
                                f"({type(e).__name__}: {e})") from None
         if not hasattr(model.visual, "layer4"):
             raise EncoderError(f"{model_name!r} is not a CLIP ResNet (its visual tower has no layer4)")
+        # CLIP's attention pool turns res5 into one embedding; the stage outputs come before it, so it
+        # is dropped (14.7 M parameters for RN50 that no forward reads and no checkpoint should carry).
+        model.visual.attnpool = torch.nn.Identity()
         self.visual = model.visual.eval()
         for p in self.visual.parameters():
             p.requires_grad_(False)

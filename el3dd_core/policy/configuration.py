@@ -13,12 +13,17 @@ from pathlib import Path
 from el3dd_core.diffusion.scheduler import SchedulerConfig
 from el3dd_core.geometry.trajectory import ROTATION_TARGETS
 
-# 3DDA's CALVIN bounds for relative-to-gripper xyz (union of scenes A-D, +-0.01 m).
-CALVIN_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
+# 3DDA's CALVIN bounds for relative-to-gripper xyz: the union of scenes A-D's, widened by 0.01 m
+# (3d_diffuser_actor: tasks/calvin_rel_traj_location_bounds_task_ABC_D.json, get_gripper_loc_bounds).
+CALVIN_REL_BOUNDS = ((-0.30205888509750367, -0.2568879818916321, -0.21557966828346253),
+                     (0.36127854347229005, 0.3377084231376648, 0.18373555898666383))
+# The same to the millimetre: what the desk policies were trained with.
+DESK_REL_BOUNDS = ((-0.302, -0.257, -0.216), (0.361, 0.338, 0.184))
 BACKBONES = ("clip_rn50", "lseg", "cnn", "patch")
 FPS_UPDATES = ("per-step", "per-observation")
 PROPRIOS = ("position", "pose", "pose-width")
 PATCH_INPUTS = ("rgb", "rgb-xyz")
+LAYOUTS = ("3dda", "compact")
 
 
 @dataclass
@@ -114,6 +119,19 @@ class PolicyConfig:
         The ``desk-cpu`` preset uses "per-observation": with 8 noise draws, two desk hours of two
         training seeds solved 45 % and 44 % of CALVIN's 100 first subtasks against 34 % for
         "per-step" with 4 (docs/desk-quality-log.md, sessions 24 and 26); ``3dda-calvin`` keeps 3DDA's.
+    layout: the denoiser's and scene encoder's block structure. "3dda" is 3D Diffuser Actor's, exactly
+        (``policy/dda_denoiser.py``; proven against 3DDA's own outputs by ``tests/test_3dda_parity.py``):
+        language cross-attention before self-attention, AdaLN on attention queries only, feed-forward
+        residuals on the modulated input, 4x-wide vision-language feed-forwards with dropout 0.1,
+        position and rotation projections before the heads, packed attention projections with a key
+        bias, ``N // fps_factor`` FPS tokens, and ``history`` proprio queries. "compact"
+        (``policy/denoiser.py``) is the smaller block structure the desk policies were tuned with:
+        language after self-attention with its own feed-forward, AdaLN on keys and values too, no
+        key bias, ``ceil(N / fps_factor)`` FPS tokens; it alone offers ``value_position`` "relative"
+        and ``fps_update`` "per-observation". Configs saved before the field existed load as
+        "compact", as they were trained.
+    history: how many gripper poses the proprio queries read (3DDA's ``nhist``; its CALVIN script
+        uses 3: the current pose and the two before it). "3dda" layout only.
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -156,6 +174,8 @@ class PolicyConfig:
     fps_update: str = "per-step"
     proprio: str = "position"
     rotation_target: str = "relative"
+    layout: str = "3dda"
+    history: int = 1
 
     def __post_init__(self):
         if isinstance(self.position_scheduler, dict):
@@ -214,6 +234,16 @@ class PolicyConfig:
         if self.vae is not None and self.vae.get("rotation_target", "relative") != self.rotation_target:
             raise ValueError(f"the VAE was trained on {self.vae.get('rotation_target', 'relative')} rotations, "
                              f"the policy's rotation_target is {self.rotation_target!r}; train the VAE with the same one")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(map(repr, LAYOUTS))}, got {self.layout!r}")
+        if self.history < 1:
+            raise ValueError(f"history must be >= 1, got {self.history}")
+        if self.layout == "3dda":
+            if self.value_position != "none" or self.fps_update != "per-step":
+                raise ValueError("the '3dda' layout has 3DDA's attention only: value_position 'relative' and "
+                                 "fps_update 'per-observation' need layout 'compact'")
+        elif self.history != 1:
+            raise ValueError(f"history {self.history} needs layout '3dda' (the compact layout reads one gripper pose)")
         if not 1 <= self.inference_steps <= self.position_scheduler.num_train_timesteps:
             raise ValueError("inference_steps must be in 1..num_train_timesteps")
         if self.diffusion == "latent" and not 1 <= self.inference_steps <= self.latent_scheduler.num_train_timesteps:
@@ -235,6 +265,8 @@ class PolicyConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+        if "layout" not in d:  # saved before the field existed: the compact blocks were all there was
+            d = {**d, "layout": "compact"}
         if d.get("diffusion") == "latent" and "latent_scheduler" not in d:  # saved before the field existed
             pos = d.get("position_scheduler") or asdict(cls().position_scheduler)
             pos = pos if isinstance(pos, dict) else asdict(pos)
@@ -252,7 +284,8 @@ PRESETS = {
     "desk-cpu": lambda: PolicyConfig(
         embedding_dim=96, num_heads=4, backbone="patch", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
-        num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0,
+        num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0, layout="compact",
+        position_bounds=DESK_REL_BOUNDS,
         fps_update="per-observation",  # the desk's best hour over two training seeds (sessions 24, 26)
         # the level hand: better than "relative" at three of four training seeds and on their mean (sessions 43-47)
         rotation_target="yaw-relative",

@@ -18,6 +18,7 @@ from el3dd_core.devices import seeded_randn, to_device
 from el3dd_core.diffusion.losses import dda_loss
 from el3dd_core.diffusion.scheduler import NoiseScheduler, inference_scheduler
 from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.policy.dda_denoiser import DDADenoiser
 from el3dd_core.policy.denoiser import TrajectoryDenoiser
 from el3dd_core.policy.scene_encoder import SceneEncoder
 
@@ -31,7 +32,7 @@ class DiffuserActor(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = SceneEncoder(cfg, load_backbone_weights)
-        self.denoiser = TrajectoryDenoiser(cfg)
+        self.denoiser = DDADenoiser(cfg) if cfg.layout == "3dda" else TrajectoryDenoiser(cfg)
         self.vae = None
         if cfg.diffusion == "latent":  # frozen: trained by train-vae, carried inside this checkpoint
             from el3dd_core.vae.configuration import VAEConfig
@@ -64,9 +65,15 @@ class DiffuserActor(nn.Module):
         return self
 
     def prepare_inputs(self, pcd, curr_gripper, text, text_mask=None, rgb=None, features=None, sbert=None) -> dict:
-        """Relative, normalised scene points; images at ``image_size``; at most ``text_tokens`` tokens."""
+        """Relative, normalised scene points; images at ``image_size``; at most ``text_tokens`` tokens.
+
+        ``curr_gripper`` (B, H, >= 10): the gripper's state at the last H poses, oldest first, the
+        current one last (``geometry.trajectory.gripper_state``): everything is made relative to the
+        current one."""
         size = self.cfg.image_size
-        grip = curr_gripper[:, 0, :3]
+        if curr_gripper.shape[1] < self.cfg.history:
+            raise ValueError(f"this policy reads {self.cfg.history} gripper poses, the input has {curr_gripper.shape[1]}")
+        grip = curr_gripper[:, -1, :3]
         if pcd.shape[-1] != size:
             pcd = F.interpolate(pcd.flatten(0, 1), size=(size, size), mode="nearest").unflatten(0, pcd.shape[:2])
             if rgb is not None:
@@ -81,12 +88,18 @@ class DiffuserActor(nn.Module):
             text_mask = None if text_mask is None else text_mask[:, : self.cfg.text_tokens].bool()
         return {"rgb": rgb, "features": features, "pcd": npcd, "text": text, "text_mask": text_mask, "sbert": sbert,
                 "gripper_pos": self.normalize_pos(torch.zeros_like(grip)),  # the gripper is the origin
-                "gripper_state": curr_gripper[:, 0]}  # world xyz, 6D rotation, open state[, finger width]
+                "gripper_history": self.normalize_pos(curr_gripper[:, -self.cfg.history:, :3] - grip[:, None]),
+                "gripper_state": curr_gripper[:, -1]}  # world xyz, 6D rotation, open state[, finger width]
 
     def encode(self, inputs: dict) -> tuple[dict, torch.Tensor, torch.Tensor | None]:
         scene, pos, lang, mask = self.encoder(inputs["rgb"], inputs["pcd"], inputs["text"], inputs["text_mask"],
                                               inputs["features"], inputs.get("sbert"))
-        return self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang, inputs.get("gripper_state"), mask), lang, mask
+        if self.cfg.layout == "3dda":
+            ctx = self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang, inputs.get("gripper_state"), mask,
+                                        inputs.get("gripper_history"))
+        else:
+            ctx = self.denoiser.prepare(scene, pos, inputs["gripper_pos"], lang, inputs.get("gripper_state"), mask)
+        return ctx, lang, mask
 
     # ------------------------------------------------------------ training
     def forward(self, batch: dict, text_key: str, noise: tuple | None = None, sbert_key: str | None = None) -> dict:
@@ -194,8 +207,12 @@ class DiffuserActor(nn.Module):
             trace["fps_xyz"] = raw["fps_xyz"][pick]
         return {k: v[pick] for k, v in out.items()}
 
-    def _sample_encoded(self, ctx, lang, mask, b, generator, steps, trace, sampler=None) -> dict:
-        """Denoise ``b`` trajectories (or latents) from an encoded observation."""
+    def _sample_encoded(self, ctx, lang, mask, b, generator, steps, trace, sampler=None, noise=None) -> dict:
+        """Denoise ``b`` trajectories (or latents) from an encoded observation.
+
+        ``noise``: an iterator of the standard normal draws to use, in the order they are drawn
+        (the initial sample, then each step's position and rotation noise; 3DDA's order), in place of
+        ``generator``'s: replays a recorded run (the 3DDA conformance tests)."""
         if self.vae is not None:
             return self._sample_latent(ctx, lang, mask, b, generator, steps, trace, sampler)
         p, r = self.cfg.num_poses, self.cfg.rotation_dim
@@ -204,13 +221,14 @@ class DiffuserActor(nn.Module):
         rot_sched, _ = inference_scheduler(self.rot_scheduler, sampler)
         pos_sched.set_timesteps(steps)
         rot_sched.set_timesteps(steps)
-        x = seeded_randn((b, p, 3 + r), generator, self.pos_lo) * scale
+        x = (seeded_randn((b, p, 3 + r), generator, self.pos_lo) if noise is None else next(noise)) * scale
         open_logits = None
         for t in pos_sched.timesteps:
             tt = torch.full((b,), int(t), dtype=torch.long, device=x.device)
             eps_pos, eps_rot, open_logits = self.denoiser(x, tt, ctx, lang, mask)
-            x = torch.cat([pos_sched.step(eps_pos, int(t), x[..., :3], generator),
-                           rot_sched.step(eps_rot, int(t), x[..., 3:], generator)], -1)
+            draws = (None, None) if noise is None or int(t) == 0 else (next(noise), next(noise))
+            x = torch.cat([pos_sched.step(eps_pos, int(t), x[..., :3], generator, draws[0]),
+                           rot_sched.step(eps_rot, int(t), x[..., 3:], generator, draws[1])], -1)
             if trace is not None:
                 trace.setdefault("steps", []).append((self.unnormalize_pos(x[..., :3]), torch.sigmoid(open_logits)[..., 0]))
         if trace is not None:
@@ -277,6 +295,8 @@ class DiffuserActor(nn.Module):
             state = load_file(str(weights))
         except (SafetensorError, OSError) as e:
             raise CheckpointError(f"{weights}: cannot be read ({e})") from None
+        # Checkpoints written before the CLIP trunk dropped its unused attention pool still carry it.
+        state = {k: v for k, v in state.items() if not k.startswith("encoder.trunk.visual.attnpool.")}
         own = model.state_dict()
         missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
         wrong = [k for k in own if k in state and own[k].shape != state[k].shape]

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from el3dd_core.policy.configuration import PolicyConfig
+from el3dd_core.policy.dda_layers import ParallelCrossAttention
 from el3dd_core.policy.layers import Block, RotaryPositionEncoding3D
 
 
@@ -121,7 +122,10 @@ class SceneEncoder(nn.Module):
         self.text_proj = nn.Linear(cfg.text_dim + concat, d)
         if cfg.sbert_dim and cfg.sbert_combine == "token":
             self.sbert_proj = nn.Linear(cfg.sbert_dim, d)
-        self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads, conditioned=False) for _ in range(cfg.num_vl_attn_layers))
+        if cfg.layout == "3dda":  # 3DDA's vision-language layers: dropout 0.1, a 4x-wide feed-forward
+            self.vl_layers = nn.ModuleList(ParallelCrossAttention(d, cfg.num_heads) for _ in range(cfg.num_vl_attn_layers))
+        else:
+            self.vl_layers = nn.ModuleList(Block(d, cfg.num_heads, conditioned=False) for _ in range(cfg.num_vl_attn_layers))
         self.rotary = RotaryPositionEncoding3D(d, cfg.rotary_scale)
 
     def image_features(self, rgb: torch.Tensor | None, features: dict | None,
@@ -174,5 +178,8 @@ class SceneEncoder(nn.Module):
         pos = pos.reshape(b, ncam, 3, h * w).permute(0, 1, 3, 2).reshape(b, ncam * h * w, 3)
         lang, text_mask = self.language(text, text_mask, sbert)
         for layer in self.vl_layers:
-            tokens = layer(tokens, context=lang, context_mask=text_mask)
+            if self.cfg.layout == "3dda":
+                tokens = layer(tokens, lang, key_mask=text_mask)
+            else:
+                tokens = layer(tokens, context=lang, context_mask=text_mask)
         return tokens, pos, lang, text_mask

@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from el3dd_core.policy.configuration import CALVIN_REL_BOUNDS
+from el3dd_core.policy.configuration import DESK_REL_BOUNDS
 
 
 @dataclass
@@ -30,7 +30,7 @@ class VAEConfig:
     width: int = 512
     num_layers: int = 2
     kl_weight: float = 1e-5
-    position_bounds: tuple = CALVIN_REL_BOUNDS
+    position_bounds: tuple = DESK_REL_BOUNDS
     scale_factor: float = 1.0
     rotation_target: str = "relative"
 
