@@ -1,4 +1,4 @@
-"""The calvin_env adapter, against a real calvin_env install (skipped where it is absent, as in CI)."""
+"""The calvin_env adapter, against a real calvin_env install (CI installs it from ../shared/calvin_env; skipped where it is absent)."""
 
 import numpy as np
 import pytest

@@ -3,6 +3,7 @@
 import json
 import os
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -279,14 +280,9 @@ def test_cli_bad_input(tmp_path, args, problem):
     assert problem in res.output and "Traceback" not in res.output
 
 
-def test_calvin_env_absent_names_what_to_install():
+def test_calvin_env_absent_names_what_to_install(monkeypatch):
     pytest.importorskip("pybullet")
-    try:
-        import calvin_env  # noqa: F401
-
-        pytest.skip("calvin_env is installed here")
-    except ImportError:
-        pass
+    monkeypatch.setitem(sys.modules, "calvin_env", None)  # absent, even where it is installed
     from el3dd_core.evaluation.envs import make_env
 
     with pytest.raises(EnvError, match="pip install"):

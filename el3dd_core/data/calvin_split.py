@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from el3dd_core.data.safe_npy import UnsafeNpyError, load_pickled_object
 from el3dd_core.tasks.symbolic import TASK_NAMES
 
 FRAME_KEYS = {
@@ -53,10 +54,12 @@ def resolve_split(src: Path, split: str) -> Path:
 
 
 def _load_pickle_npy(path: Path):
-    """CALVIN's annotation/scene files are pickled numpy objects; they are only read from the
-    dataset the user points at, as CALVIN's own loaders do."""
+    """CALVIN's annotation/scene files are pickled numpy objects: read by a restricted unpickler
+    that admits only arrays, dicts, lists, strings and numbers, so a crafted file runs no code."""
     try:
-        return np.load(path, allow_pickle=True).item()
+        return load_pickled_object(path)
+    except UnsafeNpyError as e:
+        raise DataError(str(e)) from None
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same user-facing problem
         raise DataError(f"{path}: cannot be read ({type(e).__name__}: {e})") from None
 
