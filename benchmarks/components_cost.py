@@ -44,7 +44,7 @@ def _batch(model: DiffuserActor, b: int) -> dict:
     s = 160 if cfg.image_size == 160 else 200  # what the dataset delivers before the model resizes
     g = torch.Generator().manual_seed(0)
     batch = {"rgb": torch.rand(b, cfg.num_cameras, 3, s, s, generator=g), "pcd": torch.rand(b, cfg.num_cameras, 3, s, s, generator=g) * 0.4,
-             "curr_gripper": torch.zeros(b, 1, 10), "text": torch.randn(b, cfg.text_tokens, cfg.text_dim, generator=g),
+             "curr_gripper": torch.zeros(b, cfg.history, 10), "text": torch.randn(b, cfg.text_tokens, cfg.text_dim, generator=g),
              "trajectory": torch.cat([torch.randn(b, cfg.num_poses, 3, generator=g) * 0.05,
                                       torch.tensor([1.0, 0, 0, 0, 1, 0]).expand(b, cfg.num_poses, 6)], -1),
              "trajectory_open": torch.ones(b, cfg.num_poses, 1)}

@@ -18,9 +18,11 @@ same state with the same seeds as ``el3dd evaluate`` and its TCP path is compare
   differently from a block missed 2 cm beside it. ``per_task`` gathers these over a task's failures.
 
 ``--instructions held-out,training`` runs the policy twice from each state with the same seeds, told
-the held-out sentence that ``el3dd evaluate`` gives (CALVIN's protocol) and each task's first training
-sentence: the difference is how much of the failure is understanding a new sentence rather than doing
-the task. ``--plan-pace`` and ``--seed`` are ``el3dd evaluate``'s, so with the same ones the held-out
+the held-out sentence that ``el3dd evaluate`` gives and each task's first desk training sentence: the
+difference is how much of the failure is understanding a new sentence rather than doing the task.
+The held-out sentences are those of ``--eval-instructions``, as ``el3dd evaluate --instructions``:
+CALVIN's validation sentences (the default) or el3dd's held-out desk sentences. ``--plan-pace``,
+``--seed`` and ``--eval-instructions`` are ``el3dd evaluate``'s, so with the same ones the held-out
 run's successes are that evaluation's first subtasks.
 
     python benchmarks/desk_first_subtask.py --policy runs/desk_quality/el3dd/final_ema --chains 100 \\
@@ -162,16 +164,17 @@ SENTENCES = ("held-out", "training")
 
 def _shard(args) -> list[dict]:
     """Worker ``i`` of ``n`` takes chains i, i + n, ... (each worker loads its own simulator and policy)."""
-    policy_dir, chains, shard, n, threads, variants, plan_pace, seed, budget = args
+    policy_dir, chains, shard, n, threads, variants, plan_pace, seed, budget, eval_instructions = args
     import torch
 
     from el3dd_core.evaluation.agents import ExpertAgent, PolicyAgent
     from el3dd_core.evaluation.envs import DeskEvalEnv
     from el3dd_core.evaluation.runner import cached_chains
-    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS
+    from el3dd_core.tasks.instructions import TRAIN_INSTRUCTIONS, evaluation_sentences
 
     torch.set_num_threads(threads)
-    sentences = {"held-out": EVAL_INSTRUCTIONS, "training": {t: v[0] for t, v in TRAIN_INSTRUCTIONS.items()}}
+    held_out = evaluation_sentences(eval_instructions)
+    sentences = {"held-out": held_out, "training": {t: v[0] for t, v in TRAIN_INSTRUCTIONS.items()}}
     env = DeskEvalEnv()
     policy = PolicyAgent(policy_dir, env.cameras, plan_pace=plan_pace)
     expert = ExpertAgent(env)
@@ -181,7 +184,7 @@ def _shard(args) -> list[dict]:
             if k % n != shard:
                 continue
             task, key = chain[0], (seed, k, 0)  # the seeds el3dd evaluate --seed gives chain k's first subtask
-            ex = rollout(env, expert, state, task, EVAL_INSTRUCTIONS[task], key, 360)  # the expert's full budget
+            ex = rollout(env, expert, state, task, held_out[task], key, 360)  # the expert's full budget
             wps = waypoints(ex["actions"])
             row = {"chain": k, "task": task, "expert_success": ex["success"], "waypoints": len(wps),
                    "expert_first_waypoint_mm": round(1000 * float(np.linalg.norm(wps[0] - ex["tcp0"])), 1) if wps else None,
@@ -208,6 +211,9 @@ def main() -> None:
                          "the first one fills the summary.")
     ap.add_argument("--plan-pace", type=float, default=None, help="As el3dd evaluate --plan-pace (the benchmark's: 0.012).")
     ap.add_argument("--seed", type=int, default=0, help="As el3dd evaluate --seed.")
+    ap.add_argument("--eval-instructions", choices=("calvin", "desk"), default="calvin",
+                    help="The evaluation sentences, as el3dd evaluate --instructions: calvin (CALVIN's validation "
+                         "sentences, its default) or desk (el3dd's held-out desk sentences).")
     ap.add_argument("--step-budget", type=int, default=360, help="The policy's env steps (CALVIN's 360).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
@@ -226,8 +232,8 @@ def main() -> None:
         raise SystemExit(f"error: {e}") from None
     cached_chains(args.chains)  # drawn once here, not by every worker
     t0 = time.perf_counter()
-    jobs = [(str(args.policy), args.chains, i, args.workers, args.threads, variants, args.plan_pace, args.seed, args.step_budget)
-            for i in range(args.workers)]
+    jobs = [(str(args.policy), args.chains, i, args.workers, args.threads, variants, args.plan_pace, args.seed, args.step_budget,
+             args.eval_instructions) for i in range(args.workers)]
     if args.workers == 1:
         parts = [_shard(jobs[0])]
     else:
@@ -237,6 +243,7 @@ def main() -> None:
             parts = pool.map(_shard, jobs)
     rows = sorted((r for part in parts for r in part), key=lambda r: r["chain"])
     report = {"benchmark": "desk_first_subtask", "policy": str(args.policy), "instructions": variants[0],
+              "eval_instructions": args.eval_instructions,
               "plan_pace": args.plan_pace, "seed": args.seed, "step_budget": args.step_budget, **summarize(rows),
               "success_by_instructions": {v: sum(r["runs"][v]["policy_success"] for r in rows) for v in variants},
               "per_task": per_task(rows, variants),

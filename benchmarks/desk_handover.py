@@ -10,8 +10,9 @@ the expert's own lift, stack or place, run as in an evaluation: until the oracle
 state the expert does the task once, for its waypoints, and the policy once, from the same state rebuilt
 the same way (a fresh world and the same set-up actions; ``handover_mm`` checks that the rebuilt hand is
 where it was). Then, as ``desk_first_subtask.py`` does for first subtasks: success, and for each failure
-the first of the expert's waypoints the TCP missed and by how much. The sentence is the held-out one
-``el3dd evaluate`` gives (CALVIN's protocol).
+the first of the expert's waypoints the TCP missed and by how much. The sentence is the one
+``el3dd evaluate`` gives: ``--eval-instructions calvin`` (the default, CALVIN's validation sentence) or
+``desk`` (el3dd's held-out desk sentence), as ``el3dd evaluate --instructions``.
 
     python benchmarks/desk_handover.py --policy RUN/final_ema --tasks stack_block,push_into_drawer \\
         --trials 10 --plan-pace 0.012 --workers 2 --out desk_handover.json
@@ -47,14 +48,15 @@ def _build(env, expert, robot_obs, scene_obs, prefix: list[str]) -> np.ndarray |
 
 def _shard(args) -> list[dict]:
     """Worker ``i`` of ``n`` takes trials i, i + n, ... (each worker loads its own simulator and policy)."""
-    policy_dir, jobs, shard, n, threads, plan_pace, budget = args
+    policy_dir, jobs, shard, n, threads, plan_pace, budget, eval_instructions = args
     import torch
 
     from el3dd_core.evaluation.agents import ExpertAgent, PolicyAgent
     from el3dd_core.evaluation.envs import DeskEvalEnv
-    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS
+    from el3dd_core.tasks.instructions import evaluation_sentences
 
     torch.set_num_threads(threads)
+    held_out = evaluation_sentences(eval_instructions)
     env = DeskEvalEnv()
     policy = PolicyAgent(policy_dir, env.cameras, plan_pace=plan_pace)
     expert = ExpertAgent(env)
@@ -70,14 +72,14 @@ def _shard(args) -> list[dict]:
                 rows.append({**row, "setup_failed": True})
                 continue
             try:
-                ex = run_subtask(env, expert, task, EVAL_INSTRUCTIONS[task], key, SETUP_BUDGET)
+                ex = run_subtask(env, expert, task, held_out[task], key, SETUP_BUDGET)
             except RuntimeError:  # no expert waypoints to compare with; the policy still runs
                 ex = {"success": False, "actions": np.zeros((0, 7))}
             again = _build(env, expert, job["robot_obs"], job["scene_obs"], job["prefix"])
             if again is None:  # the same actions in a fresh world did not repeat the set-up
                 rows.append({**row, "setup_failed": True, "setup_repeat": False})
                 continue
-            po = run_subtask(env, policy, task, EVAL_INSTRUCTIONS[task], key, budget)
+            po = run_subtask(env, policy, task, held_out[task], key, budget)
             wps = waypoints(ex["actions"])
             row.update({"setup_failed": False, "handover_mm": round(1000 * float(np.linalg.norm(again[:3] - pose[:3])), 3),
                         "expert_success": ex["success"], "waypoints": len(wps), "runs": {"held-out": diagnose(ex, po)}})
@@ -125,6 +127,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1, help="Processes, each with its own simulator and policy.")
     ap.add_argument("--plan-pace", type=float, default=None, help="As el3dd evaluate --plan-pace (the benchmark's: 0.012).")
     ap.add_argument("--step-budget", type=int, default=360, help="The policy's env steps (CALVIN's 360).")
+    ap.add_argument("--eval-instructions", choices=("calvin", "desk"), default="calvin",
+                    help="The evaluation sentences, as el3dd evaluate --instructions: calvin (CALVIN's validation "
+                         "sentences, its default) or desk (el3dd's held-out desk sentences).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     from el3dd_core.evaluation.agents import AgentError, resolve_policy_path
@@ -143,7 +148,8 @@ def main() -> None:
         raise SystemExit(f"error: {e}") from None
     t0 = time.perf_counter()
     jobs = plan_trials(tasks, args.trials, args.seed)
-    work = [(str(args.policy), jobs, i, args.workers, args.threads, args.plan_pace, args.step_budget) for i in range(args.workers)]
+    work = [(str(args.policy), jobs, i, args.workers, args.threads, args.plan_pace, args.step_budget, args.eval_instructions)
+            for i in range(args.workers)]
     if args.workers == 1:
         parts = [_shard(work[0])]
     else:
@@ -154,6 +160,7 @@ def main() -> None:
     rows = sorted((r for part in parts for r in part), key=lambda r: (tasks.index(r["task"]), r["trial"]))
     counted = [r for r in rows if not r["setup_failed"]]
     report = {"benchmark": "desk_handover", "policy": str(args.policy), "instructions": "held-out",
+              "eval_instructions": args.eval_instructions,
               "plan_pace": args.plan_pace, "seed": args.seed, "step_budget": args.step_budget, "trials_per_task": args.trials,
               "policy_success": sum(r["policy_success"] for r in counted), "expert_success": sum(r["expert_success"] for r in counted),
               "trials": len(counted), "per_task": summarize(rows),

@@ -1,7 +1,8 @@
 """How much a trained policy's plans move when it hears the held-out instruction instead of a training one.
 
-Evaluation gives every subtask one held-out sentence the policy never heard (``EVAL_INSTRUCTIONS``);
-training gives paraphrases. This measures, on the expert's own states (images and poses the policy
+Evaluation gives every subtask one held-out sentence the policy never heard (``--eval-instructions``,
+as ``el3dd evaluate --instructions``: CALVIN's validation sentences by default, or ``desk``, el3dd's
+held-out desk sentences); training gives paraphrases. This measures, on the expert's own states (images and poses the policy
 was trained on, so vision is in distribution), the distance of the planned last pose (what decides
 a subtask) to the next keypose twice: once with the episode's training instruction and once with
 the task's held-out instruction. The difference per task is the policy's language gap; a task
@@ -32,11 +33,12 @@ import torch
 from rich.progress import Progress, TimeElapsedColumn
 
 from el3dd_core.policy.inference import Policy
-from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS
+from el3dd_core.tasks.instructions import evaluation_sentences
 from el3dd_core.training.train_policy import split_files
 from report import emit
 
 CAMERAS = ("static", "gripper")
+TASKS = set(evaluation_sentences("calvin"))
 
 
 def observation(h: h5py.File, frame: int) -> dict:
@@ -55,7 +57,7 @@ def states(data: Path, files: list[str], per_task: int, intervals: int) -> list[
     for f in sorted(files):
         with h5py.File(data / f, "r") as h:
             task = str(h.attrs["task"])
-            if task not in EVAL_INSTRUCTIONS or seen.get(task, 0) >= per_task:
+            if task not in TASKS or seen.get(task, 0) >= per_task:
                 continue
             seen[task] = seen.get(task, 0) + 1
             starts, ends = h["targets/start"][:], h["targets/abs_xyz"][:, -1]
@@ -78,9 +80,9 @@ def paired(train: list[float], held: list[float], margin: float = 20.0) -> dict:
             "mean_diff_mm": round(float(d.mean()), 1)}
 
 
-def score(policy: Policy, data: Path, todo: list, bar: Progress, name: str) -> dict:
+def score(policy: Policy, data: Path, todo: list, bar: Progress, name: str, eval_instructions: str = "calvin") -> dict:
     """One policy's errors on every state under both sentences, per task and the states it lost most on."""
-    held_out = dict(EVAL_INSTRUCTIONS)
+    held_out = evaluation_sentences(eval_instructions)
     rows = []  # (task, training mm, held-out mm) per state, in ``todo``'s order
     job = bar.add_task(name, total=len(todo))
     for n, (f, task, frame, target) in enumerate(todo):
@@ -114,6 +116,9 @@ def main() -> None:
     ap.add_argument("--episodes-per-task", type=int, default=4)
     ap.add_argument("--intervals", type=int, default=4, help="Keypose intervals scored per episode (its first N).")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--eval-instructions", choices=("calvin", "desk"), default="calvin",
+                    help="The evaluation sentences, as el3dd evaluate --instructions: calvin (CALVIN's validation "
+                         "sentences, its default) or desk (el3dd's held-out desk sentences).")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -124,13 +129,14 @@ def main() -> None:
     train, held = split_files(meta["files"], 0.1)
     todo = states(args.data, train if args.split == "train" else held, args.episodes_per_task, args.intervals)
     report = {"benchmark": "desk_instruction_gap", "data": str(args.data), "split": args.split, "states": len(todo),
+              "eval_instructions": args.eval_instructions,
               "metric": "distance (mm) of the planned last pose to the next keypose, same state and noise, "
                         "with the episode's training instruction and with the task's held-out one",
               "policies": {}}
     t0 = time.perf_counter()
     with Progress(*Progress.get_default_columns(), TimeElapsedColumn(), transient=True) as bar:
         for p in args.policy:
-            report["policies"][str(p)] = score(Policy.from_pretrained(p), args.data, todo, bar, str(p))
+            report["policies"][str(p)] = score(Policy.from_pretrained(p), args.data, todo, bar, str(p), args.eval_instructions)
     report["seconds"] = round(time.perf_counter() - t0, 1)
     emit(report, args.out)
 

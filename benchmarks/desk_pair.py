@@ -11,8 +11,10 @@ one recipe (docs/desk-quality-log.md, session 25): that needs two hours with dif
 
 Either side may also be a `desk_quality.py` report (JSON) instead of a folder: its EL3DD policy's
 `chain_successes`, so that an hour whose evaluation folder is gone still pairs with a new one. The
-benchmark evaluates with `el3dd evaluate`'s defaults (seed 0, 360 steps per subtask, the desk), which is
-what a report stands for; it has no subtask records, so its per-task counts are empty.
+benchmark evaluates with `el3dd evaluate`'s defaults (seed 0, 360 steps per subtask, the desk) and the
+instruction set its `eval_instructions` names (reports from before that field were told the desk's held-out
+sentences), which is what a report stands for; it has no subtask records, so its per-task counts are empty.
+Two evaluations told different instruction sets do not pair.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from report import emit
 # What must match for two evaluations to have run the same chains from the same states. The evaluation
 # seed is not among them: it draws the policy's sampling noise on the same chains, so one policy under two
 # seeds pairs too (how far one evaluation of it is from another, docs/desk-quality-log.md, session 41).
-SAME_CHAINS = ("env", "chains", "step_budget", "calvin_config")
+SAME_CHAINS = ("env", "chains", "step_budget", "calvin_config", "instructions")
 SLOW_STEPS = 120  # a success after this many env steps is counted apart: the policy retried
 
 
@@ -42,7 +44,8 @@ def read_report(path: Path, policy: str = "el3dd") -> tuple[dict, dict[int, dict
     try:
         report = json.loads(Path(path).read_text())
         successes = report["policies"][policy]["chain_successes"]
-        config = {**REPORT_EVALUATION, "chains": int(report["chains"]), "policy": f"{path}:{policy}"}
+        config = {**REPORT_EVALUATION, "chains": int(report["chains"]), "policy": f"{path}:{policy}",
+                  "instructions": report.get("eval_instructions", "desk")}  # desk: reports from before the option
         return config, {i: {"index": i, "success": int(n), "subtasks": []} for i, n in enumerate(successes)}
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ResultsError(f"{path}: not a desk_quality report with {policy}'s chain_successes ({e})") from None
@@ -88,7 +91,7 @@ def pair(a: tuple[dict, dict[int, dict]], b: tuple[dict, dict[int, dict]]) -> di
     (ca, ra), (cb, rb) = a, b
     differ = [k for k in SAME_CHAINS if ca.get(k) != cb.get(k)]
     if differ:
-        raise ValueError(f"the two evaluations ran different chains ({', '.join(differ)} differ)")
+        raise ValueError(f"the two evaluations ran different chains or sentences ({', '.join(differ)} differ)")
     common = sorted(set(ra) & set(rb))
     if not common:
         raise ValueError("the two evaluations have no finished chain in common")

@@ -1,6 +1,7 @@
 """Desk quality: an EL3DD desk-cpu policy (latent diffusion + sbert) and the 3DDA action-space
 baseline, trained on the same data for the same wall-clock budget, evaluated on CALVIN-protocol
-chains with held-out instructions; the scripted expert and a random policy as bounds.
+chains with held-out instructions (`--eval-instructions`: CALVIN's validation sentences by default, as
+`el3dd evaluate`); the scripted expert and a random policy as bounds.
 Targets (issue 7): EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg len >= 1.5 over 100 chains.
 
 By default the two policies train at the same time, one thread each, so that both get the same share of
@@ -169,6 +170,10 @@ def main() -> None:
                          "sessions 5-14 trained it on keyposes).")
     ap.add_argument("--instructions", default="recorded", choices=("recorded", "paraphrases"),
                     help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
+    ap.add_argument("--eval-instructions", default="calvin", choices=("calvin", "desk"),
+                    help="el3dd evaluate --instructions of every evaluation: calvin (CALVIN's validation sentences) or "
+                         "desk (el3dd's held-out desk sentences, what evaluations were told before the option); "
+                         "calvin evaluations go to WORK/eval-NAME-calvin, desk ones where they always went.")
     ap.add_argument("--instruction-noise", type=float, default=0.0,
                     help="train-ldm --instruction-noise of both policies (noise on the instruction vectors, relative norm).")
     ap.add_argument("--noise-draws", type=int, default=1,
@@ -219,9 +224,11 @@ def main() -> None:
         for cmd in train:
             _run_all([cmd], env)
     trained = time.time()
+    told = "-calvin" if args.eval_instructions == "calvin" else ""  # desk: the folders of reports from before the option
     suffix = ((f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace:g}" if args.plan_pace else "")
-              + (f"-{args.sampler}" if args.sampler else ""))
-    pace = (["--plan-pace", str(args.plan_pace)] if args.plan_pace else []) + (["--sampler", args.sampler] if args.sampler else [])
+              + (f"-{args.sampler}" if args.sampler else "") + told)
+    pace = ((["--plan-pace", str(args.plan_pace)] if args.plan_pace else []) + (["--sampler", args.sampler] if args.sampler else [])
+            + ["--instructions", args.eval_instructions])
     for name in names:  # one after the other, two workers each
         policy = w / name / ("final_ema" if args.ema else "final")
         if not policy.exists():
@@ -234,13 +241,15 @@ def main() -> None:
     bounds = args.bound_chains or args.chains
     refs = ["expert", "random"] if args.bounds == "run" else []
     for ref in refs:  # the bounds, one after the other, two workers each
-        _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--out", str(w / f"eval-{ref}")]],
+        _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--instructions", args.eval_instructions,
+                           "--out", str(w / f"eval-{ref}{told}")]],
                  dict(os.environ))
     report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
               "training": args.training, "threads_each": threads, "processes_each": args.processes, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
               "train_seed": args.train_seed,
               "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
-              "instructions": args.instructions, "noise_draws": args.noise_draws, "instruction_noise": args.instruction_noise,
+              "instructions": args.instructions, "eval_instructions": args.eval_instructions,
+              "noise_draws": args.noise_draws, "instruction_noise": args.instruction_noise,
               "compile": args.compile, "augment": args.augment,
               "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
               "candidates": args.candidates, "plan_pace": args.plan_pace, "sampler": args.sampler, "backbone": args.backbone or preset("desk-cpu").backbone,
@@ -258,7 +267,7 @@ def main() -> None:
     report["data_segments"], report["data_frames"] = data_meta["segments"], data_meta["frames"]
     for name in names + refs:
         learned = name in ("el3dd", "baseline")
-        row = policy_row([eval_folder(w, name, suffix if learned else "", seed) for seed in range(args.evaluations if learned else 1)])
+        row = policy_row([eval_folder(w, name, suffix if learned else told, seed) for seed in range(args.evaluations if learned else 1)])
         hist = w / name / "checkpoints" / "latest"
         if hist.exists():
             state = json.loads((w / name / "checkpoints" / hist.read_text().strip() / "trainer_state.json").read_text())

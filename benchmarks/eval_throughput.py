@@ -25,7 +25,7 @@ from el3dd_core.evaluation.agents import PolicyAgent
 from el3dd_core.evaluation.envs import DeskEvalEnv
 from el3dd_core.evaluation.rollout import run_chain
 from el3dd_core.evaluation.runner import EvalConfig, evaluate
-from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS
+from el3dd_core.tasks.instructions import evaluation_sentences
 from el3dd_core.tasks.symbolic import evaluation_chains
 from report import emit
 
@@ -55,7 +55,7 @@ def serial(env, policy: Path, chains, budget: int, replan: int | None) -> tuple[
     agent = PolicyAgent(policy, env.cameras, replan)
     t0, steps = time.perf_counter(), 0
     for i, (state, chain) in enumerate(chains):
-        steps += run_chain(env, agent, i, state, chain, EVAL_INSTRUCTIONS, budget)["env_steps"]
+        steps += run_chain(env, agent, i, state, chain, evaluation_sentences(), budget)["env_steps"]
     env.close()
     return time.perf_counter() - t0, steps
 

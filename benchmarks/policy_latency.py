@@ -27,7 +27,7 @@ def _inputs(cfg, b=1):
     s = cfg.image_size
     return {"rgb": torch.rand(b, cfg.num_cameras, 3, s, s), "features": None,
             "pcd": torch.rand(b, cfg.num_cameras, 3, s, s) * 2 - 1, "text": torch.randn(b, cfg.text_tokens, cfg.text_dim),
-            "text_mask": None, "gripper_pos": torch.zeros(b, 3)}
+            "text_mask": None, "gripper_pos": torch.zeros(b, 3), "gripper_history": torch.zeros(b, cfg.history, 3)}
 
 
 def random_model(name: str):

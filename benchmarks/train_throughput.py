@@ -24,7 +24,7 @@ def _batch(cfg, b: int, trunk=None) -> dict:
     g = torch.Generator().manual_seed(0)
     batch = {"rgb": torch.rand(b, cfg.num_cameras, 3, s, s, generator=g),
              "pcd": torch.rand(b, cfg.num_cameras, 3, s, s, generator=g) * 0.4,
-             "curr_gripper": torch.zeros(b, 1, 10), "text": torch.randn(b, cfg.text_tokens, cfg.text_dim, generator=g),
+             "curr_gripper": torch.zeros(b, cfg.history, 10), "text": torch.randn(b, cfg.text_tokens, cfg.text_dim, generator=g),
              "trajectory": torch.randn(b, cfg.num_poses, 9, generator=g) * 0.05,
              "trajectory_open": torch.ones(b, cfg.num_poses, 1)}
     if trunk is not None:  # what the feature cache would hold for these images

@@ -31,11 +31,20 @@ def _parse_record(record: str) -> tuple[int, ...]:
         fail(f"--record must be a comma list of chain indices, got {record!r}")
 
 
+def instructions_note(summary: dict) -> str:
+    """Which sentences the subtasks were told: ``--instructions NAME (what they are)``."""
+    from el3dd_core.tasks.instructions import INSTRUCTION_SET_NAMES
+
+    name = summary.get("instructions") or summary["config"].get("instructions", "desk")
+    return f"--instructions {name} ({INSTRUCTION_SET_NAMES.get(name, 'unknown')})"
+
+
 def results_table(summary: dict) -> Table:
     """The paper's table: success rate of 1..5 tasks in a row and the average length."""
     cfg = summary["config"]
+    note = instructions_note(summary)
     table = Table(title=f"{cfg['policy']} on {cfg['env']}: {summary['chains']} chains, "
-                        f"{cfg['step_budget']} steps per subtask")
+                        f"{cfg['step_budget']} steps per subtask\n{note}", min_width=len(note) + 2)
     for k in range(1, 6):
         table.add_column(f"{k}", justify="right")
     table.add_column("Avg. Len.", justify="right", style="bold")
@@ -84,6 +93,9 @@ def evaluate(
     inference: str = typer.Option("eager", "--inference",
                                   help="eager, or compiled (torch.compile the denoiser: ~30 s per worker, then 1.25-1.4x faster steps)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
+    instructions: str = typer.Option("calvin", "--instructions",
+                                     help="The sentence each subtask is told: calvin (CALVIN's validation sentence of the "
+                                          "task, as CALVIN's evaluation gives it) or desk (el3dd's held-out desk sentence)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the policy's sampling noise: chain i's subtask k draws from "
                                                "(seed, i, k). The chains and their start states stay CALVIN's."),
     shard: str = typer.Option(None, "--shard", help="i/n: evaluate every n-th chain from i (default under torchrun: RANK/WORLD_SIZE)."),
@@ -103,7 +115,7 @@ def evaluate(
         cfg = EvalConfig(policy=policy, env=env, calvin_config=calvin_config, chains=chains, step_budget=step_budget,
                          replan_every=replan_every, inference_steps=inference_steps, candidates=candidates,
                          inference=inference, seed=seed, plan_pace=plan_pace, sampler=sampler, device=device,
-                         shard=_parse_shard(shard), record=_parse_record(record))
+                         instructions=instructions, shard=_parse_shard(shard), record=_parse_record(record))
         check_agent(cfg)
     except (ValueError, EnvError, AgentError) as e:
         fail(str(e))
@@ -133,7 +145,8 @@ def evaluate(
     i, n = cfg.shard
     where = out / ("results.json" if n == 1 else f"results-{i}-of-{n}.json")
     steps_per_s = summary["env_steps"] / summary["chain_seconds"] if summary["chain_seconds"] else 0.0
-    console.print(f"evaluated {summary['chains']} chains (shard {i}/{n}): avg len {summary['avg_len']:.2f}, "
+    console.print(f"evaluated {summary['chains']} chains (shard {i}/{n}, {instructions_note(summary)}): "
+                  f"avg len {summary['avg_len']:.2f}, "
                   f"{summary['errors']} failed with errors, {steps_per_s:.0f} env steps/s per worker -> {where}", soft_wrap=True)
 
 
@@ -151,4 +164,4 @@ def merge_eval(
     console.print(results_table(summary))
     if note := numerics_note(summary):
         console.print(note, highlight=False, soft_wrap=True)
-    console.print(f"merged {summary['chains']} chains -> {out / 'results.json'}")
+    console.print(f"merged {summary['chains']} chains ({instructions_note(summary)}) -> {out / 'results.json'}")

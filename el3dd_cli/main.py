@@ -34,6 +34,9 @@ def collect(
     recoveries: float = typer.Option(0.0, "--recoveries",
                                      help="Fraction (0..1) of grasping subtasks whose expert first misses the grasp by "
                                           "2-5 cm and recovers; only the recovery is annotated."),
+    instructions: str = typer.Option("calvin", "--instructions",
+                                     help="Annotation sentences: calvin (CALVIN's training sentences) or desk (el3dd's "
+                                          "paraphrases); never the sentences evaluate gives."),
 ) -> None:
     """Record scripted-expert chains on the desk in CALVIN's on-disk layout (resumable)."""
     from el3dd_core.data.collect import CollectConfig, CollectError, check_out_dir, collect as run_collect
@@ -42,7 +45,7 @@ def collect(
         fail(f"--workers must be >= 1, got {workers}")
     try:
         cfg = CollectConfig(episodes=episodes, seed=seed, chain_length=chain_length, subtask_steps=subtask_steps,
-                            segment_end=segment_end, recoveries=recoveries)
+                            segment_end=segment_end, recoveries=recoveries, instructions=instructions)
         check_out_dir(out, cfg)
     except CollectError as e:
         fail(str(e))
@@ -76,7 +79,14 @@ def preprocess(
     targets: str = typer.Option("actions", "--targets",
                                 help="Trajectory targets from the commanded 'actions' (executable) or the observed 'states' (3DDA)."),
     keypose_start: str = typer.Option("3dda", "--keypose-start",
-                                      help="'3dda': 3DDA's keypose rule; 'gap': also no acceleration keypose within 5 frames of a segment's start."),
+                                      help="'3dda': no gap from a segment's start, as 3DDA; 'gap': also no acceleration keypose within 5 frames of it."),
+    keypose_rule: str = typer.Option("largest-peaks", "--keypose-rule",
+                                     help="Acceleration keyposes: 'largest-peaks' (largest first, 5 frames from every kept one) or '3dda' "
+                                          "(3DDA's keypoint_discovery exactly: in time order, 5 frames after the last kept)."),
+    gripper_interpolation: str = typer.Option("step", "--gripper-interpolation",
+                                              help="Gripper targets between frames: 'step' (0/1) or 'linear' (3DDA: fractional at a change)."),
+    rotation_interpolation: str = typer.Option("slerp", "--rotation-interpolation",
+                                               help="Rotation targets between frames: 'slerp' or 'euler-spline' (3DDA: a cubic spline per Euler angle)."),
     text_encoders: str = typer.Option("sbert", "--text-encoders", help="Comma list of sbert, clip; or none."),
     sbert_model: str = typer.Option("sentence-transformers/all-mpnet-base-v2", "--sbert-model",
                                     help="Hub name, local path, or 'minilm' (the packaged offline all-MiniLM-L6-v2)."),
@@ -101,7 +111,8 @@ def preprocess(
         fail(f"--text-encoders: unknown encoder(s) {', '.join(unknown)} (choose from sbert, clip, none)")
     try:
         cfg = PreprocessConfig(split=split, num_poses=num_poses, skip_bad=skip_bad, targets=targets,
-                               keypose_start=keypose_start)
+                               keypose_start=keypose_start, keypose_rule=keypose_rule,
+                               gripper_interpolation=gripper_interpolation, rotation_interpolation=rotation_interpolation)
         total = len(read_segments(resolve_split(src, split)))
         encoders = []
         for n in names:  # load first: a missing model must not cost a whole conversion
@@ -215,7 +226,8 @@ def train_ldm(
                                         help="Frame of the planned rotations: relative (3DDA: Euler deltas from the gripper's "
                                              "current orientation), world, or yaw-relative (world roll and pitch, yaw relative to the "
                                              "gripper's); --vae must be trained with the same; default: the preset's."),
-    augment: str = typer.Option("none", "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale)."),
+    augment: str = typer.Option(None, "--augment", help="none or rescale (3DDA's joint RGB + point-cloud rescale); "
+                                                      "default: the preset's (3dda-calvin: rescale, desk-cpu: none)."),
     memory_cache_gb: float = typer.Option(0.0, "--memory-cache-gb",
                                           help="Keep up to this many GB of read training samples in RAM (0: off; --augment rescale rescales a copy at each draw)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + "."),
@@ -376,6 +388,27 @@ def export_policy(
     except ExportError as e:
         fail(str(e))
     console.print(f"exported the {info['weights']} weights of step {info['step']} ({info['checkpoint']}) -> {out}", soft_wrap=True)
+
+
+@app.command("import-3dda")
+def import_3dda(
+    checkpoint: Path = typer.Argument(..., help="A 3D Diffuser Actor checkpoint (.pth, as its training saves it)."),
+    out: Path = typer.Option(..., "--out", help="The policy folder to write (must not exist)."),
+    statistics: Path = typer.Option(None, "--statistics",
+                                    help="CALVIN's statistics.yaml: clip planned positions to its action bounds, "
+                                         "as 3DDA's evaluation does."),
+    text_weights: str = typer.Option("openai", "--text-weights",
+                                     help="CLIP ViT-B/32 text weights for the processor: openai, a local file, or random."),
+) -> None:
+    """A 3DDA checkpoint as an el3dd policy folder (read with weights_only: no code in the file runs)."""
+    from el3dd_core.policy.import_3dda import ImportError3DDA, import_3dda as run_import
+
+    try:
+        info = run_import(checkpoint, out, None if text_weights == "random" else text_weights, statistics)
+    except ImportError3DDA as e:
+        fail(str(e))
+    console.print(f"imported {info['keys']} tensors of {checkpoint} ({len(info['ignored'])} unused by 3DDA's forward "
+                  f"left out; history {info['history']}) -> {out}", soft_wrap=True)
 
 
 from el3dd_cli.evaluate import evaluate, merge_eval  # noqa: E402  (commands register below)

@@ -1,7 +1,9 @@
 """``el3dd demo``: the whole pipeline on the desk, from nothing to a results table, in one command.
 
-collect -> preprocess -> train-vae -> train-ldm (EL3DD latent + sbert, desk-cpu) -> evaluate on
-held-out CALVIN-protocol chains -> a Rerun recording of one evaluated chain. Each stage writes
+collect (annotated with CALVIN's training sentences) -> preprocess -> train-vae -> train-ldm (EL3DD
+latent + sbert, desk-cpu) -> evaluate on CALVIN-protocol chains, each subtask told CALVIN's validation
+sentence -> a Rerun recording of one evaluated chain. (A demo folder collected before the instruction
+sets existed resumes with the desk's sentences, for collecting and evaluating alike.) Each stage writes
 into its own folder under ``out`` and is skipped when its output is complete, or resumed when it
 was interrupted, so running the demo again continues where it stopped.
 
@@ -155,6 +157,17 @@ def _timed(summary: dict, name: str, path: Path):
         write_json(path, summary)
 
 
+def _instruction_set(raw: Path) -> str:
+    """calvin, or the set an existing collection in ``raw`` was annotated with (desk before the option)."""
+    from el3dd_core.data.collect import LEGACY_INSTRUCTIONS
+
+    try:
+        have = json.loads((raw / "collect.json").read_text())
+    except (OSError, ValueError):
+        return "calvin"  # none yet (a broken manifest is collect's to report)
+    return have.get("instructions", LEGACY_INSTRUCTIONS) if isinstance(have, dict) else "calvin"
+
+
 def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None], Callable], note: Callable[[str], None]) -> dict:
     """``stage(name, total)`` returns a progress callback for that stage; ``note`` prints a line."""
     from el3dd_core.data.collect import CollectConfig, check_out_dir, collect
@@ -173,7 +186,8 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
 
     # 1. demonstrations
-    ccfg = CollectConfig(episodes=cfg.episodes, seed=cfg.seed, chain_length=cfg.chain_length)
+    instructions = _instruction_set(out / "raw")
+    ccfg = CollectConfig(episodes=cfg.episodes, seed=cfg.seed, chain_length=cfg.chain_length, instructions=instructions)
     check_out_dir(out / "raw", ccfg)
     tick = stage("collect", cfg.episodes)
     with _timed(summary, "collect", summary_path):
@@ -232,13 +246,13 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
         summary["train_steps"] = r["step"]
     note(f"train-ldm: EL3DD (latent diffusion + sbert), desk-cpu, {summary.get('train_steps', '?')} steps")
 
-    # 5. evaluation on CALVIN-protocol chains with held-out instructions
+    # 5. evaluation on CALVIN-protocol chains, told the validation sentences of the data's instruction set
     policy = run / "final_ema" if cfg.ema_decay and (run / "final_ema").exists() else run / "final"
     if cfg.ema_decay and policy.name == "final":  # a demo folder trained before the EMA was on
         note(f"evaluate: {run} has no EMA weights (trained without them); evaluating its last weights")
     summary["policy"] = str(policy)
     ecfg = EvalConfig(policy=str(policy), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,),
-                      plan_pace=cfg.plan_pace)
+                      plan_pace=cfg.plan_pace, instructions=instructions)
     tick = stage("evaluate", cfg.chains)
     with _timed(summary, "evaluate", summary_path):
         res = evaluate(ecfg, out / "eval", workers=cfg.workers, on_chain=lambda r, extra: tick(1, avg_len=r["success"]))

@@ -29,7 +29,8 @@ def desk_data(tmp_path_factory):
     from el3dd_core.data.collect import CollectConfig, collect
 
     out = tmp_path_factory.mktemp("desk")
-    cfg = CollectConfig(episodes=2, seed=7, chain_length=1)
+    # The desk sentences: preprocess adds a collected split's desk paraphrases to paraphrases.json (test_preprocess).
+    cfg = CollectConfig(episodes=2, seed=7, chain_length=1, instructions="desk")
     summary = collect(out, cfg)
     return out, cfg, summary
 

@@ -107,3 +107,17 @@ def test_a_desk_quality_report_pairs_with_an_evaluation_of_its_chains(bench, tmp
     report.write_text(json.dumps({"chains": 4, "policies": {}}))
     with pytest.raises(bench.ResultsError, match="not a desk_quality report with el3dd's chain_successes"):
         bench.read_report(report)
+
+
+def test_evaluations_told_other_instruction_sets_do_not_pair(bench, tmp_path):
+    old = _evaluation(tmp_path / "old", {0: 1, 1: 0})  # from before --instructions: the desk's sentences
+    desk = _evaluation(tmp_path / "desk", {0: 0, 1: 1}, instructions="desk")
+    calvin = _evaluation(tmp_path / "calvin", {0: 0, 1: 1}, instructions="calvin")
+    assert bench.pair(bench.read_evaluation(old), bench.read_evaluation(desk))["chains"] == 2
+    with pytest.raises(ValueError, match=r"different chains or sentences \(instructions differ\)"):
+        bench.pair(bench.read_evaluation(old), bench.read_evaluation(calvin))
+    report = tmp_path / "report.json"
+    report.write_text(json.dumps({"chains": 2, "policies": {"el3dd": {"chain_successes": [1, 0]}}}))
+    assert bench.read_report(report)[0]["instructions"] == "desk"  # reports from before eval_instructions
+    report.write_text(json.dumps({"chains": 4, "eval_instructions": "calvin", "policies": {"el3dd": {"chain_successes": [1, 0, 0, 0]}}}))
+    assert bench.pair(bench.read_report(report), bench.read_evaluation(calvin))["chains"] == 2

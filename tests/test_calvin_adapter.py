@@ -68,8 +68,14 @@ def test_merged_config_file_is_accepted(tmp_path):
 def test_random_chains_through_the_runner(tmp_path):
     from el3dd_core.evaluation.runner import EvalConfig, evaluate
 
+    from el3dd_core.evaluation.results import read_chains
+    from el3dd_core.tasks.instructions import evaluation_sentences
+
     s = evaluate(EvalConfig(policy="random", env="calvin", chains=2, step_budget=30), tmp_path)
-    assert s["chains"] == 2 and s["errors"] == 0 and s["env_steps"] >= 60
+    assert s["chains"] == 2 and s["errors"] == 0 and s["env_steps"] >= 60 and s["instructions"] == "calvin"
+    calvin = evaluation_sentences("calvin")  # CALVIN's validation sentence, as CALVIN's own evaluation gives it
+    for r in read_chains(tmp_path / "chains-0-of-1.jsonl"):
+        assert r["instructions"] == "calvin" and all(sub["instruction"] == calvin[sub["task"]] for sub in r["subtasks"])
 
 
 def test_desk_policy_runs_on_calvin(tiny_policy, tmp_path):
@@ -77,3 +83,81 @@ def test_desk_policy_runs_on_calvin(tiny_policy, tmp_path):
 
     s = evaluate(EvalConfig(policy=str(tiny_policy), env="calvin", chains=1, step_budget=25, inference_steps=2), tmp_path)
     assert s["errors"] == 0 and s["env_steps"] == 25
+
+
+def _fake_root(tmp_path, conf=True, data=True):
+    """A copy of calvin_env's install root with its own conf/ (copied, editable) and data/ (linked)."""
+    import shutil
+
+    real = require_calvin_env()
+    root = tmp_path / "calvin_env_root"
+    root.mkdir()
+    if conf:
+        shutil.copytree(real / "conf", root / "conf")
+    if data:
+        (root / "data").symlink_to(real / "data")
+    return root
+
+
+def _evaluate_cli(tmp_path, *args):
+    from typer.testing import CliRunner
+
+    from el3dd_cli.main import app
+
+    res = CliRunner().invoke(app, ["evaluate", "random", "--env", "calvin", "--chains", "1", *args,
+                                   "--out", str(tmp_path / "out")])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 1 and len(lines) == 1 and "Traceback" not in res.output, res.output
+    assert not (tmp_path / "out").exists()
+    return lines[0]
+
+
+@pytest.mark.parametrize("missing", ["conf", "data"])
+def test_an_install_without_conf_or_data_is_one_line(tmp_path, monkeypatch, missing):
+    import el3dd_core.evaluation.calvin_adapter as adapter
+
+    root = _fake_root(tmp_path, conf=missing != "conf", data=missing != "data")
+    monkeypatch.setattr(adapter, "require_calvin_env", lambda: root)
+    with pytest.raises(EnvError, match=f"calvin_env's {missing}/ folder"):
+        adapter.check_calvin()
+    with pytest.raises(EnvError, match=f"calvin_env's {missing}/ folder"):
+        CalvinEvalEnv()
+    line = _evaluate_cli(tmp_path)
+    assert f"{root / missing}: calvin_env's {missing}/ folder" in line
+
+
+def test_a_config_of_another_scene_is_one_line(tmp_path):
+    from omegaconf import OmegaConf
+
+    from el3dd_core.evaluation.calvin_adapter import check_calvin, scene_of_config
+
+    root = require_calvin_env()
+    cfg = _load_config(None, root)
+    assert scene_of_config(cfg) == "D"
+    split = tmp_path / "task_ABC_D" / "training"
+    (split / ".hydra").mkdir(parents=True)
+    OmegaConf.save(cfg, split / ".hydra" / "merged_config.yaml")
+    assert check_calvin(str(split)) == root  # scene D is accepted
+    text = (split / ".hydra" / "merged_config.yaml").read_text()
+    assert text.count("calvin_table_D/urdf/calvin_table_D.urdf") == 1
+    (split / ".hydra" / "merged_config.yaml").write_text(text.replace("calvin_table_D", "calvin_table_A"))
+    with pytest.raises(EnvError, match="is a config of scene A; .* scene D"):
+        check_calvin(str(split))
+    assert "merged_config.yaml: is a config of scene A" in _evaluate_cli(tmp_path, "--calvin-config", str(split))
+
+
+def test_a_task_the_oracle_does_not_know_is_one_line(tmp_path, monkeypatch, calvin):
+    import el3dd_core.evaluation.calvin_adapter as adapter
+
+    state, _ = evaluation_chains(1)[0]
+    calvin.reset(*state_to_scene_obs(state, calvin.spots))
+    with pytest.raises(EnvError, match="does not know the task 'fly_away'"):
+        calvin.completed(calvin.task_state(), "fly_away")
+    root = _fake_root(tmp_path)
+    tasks = root / "conf" / "tasks" / "new_playtable_tasks.yaml"
+    lines = tasks.read_text().splitlines(keepends=True)
+    tasks.write_text("".join(ln for ln in lines if not ln.strip().startswith("open_drawer:")))
+    monkeypatch.setattr(adapter, "require_calvin_env", lambda: root)
+    with pytest.raises(EnvError, match=r"does not know 1 of CALVIN's 34 tasks \(open_drawer\)"):
+        adapter.check_calvin()
+    assert "task oracle does not know 1 of CALVIN's 34 tasks (open_drawer)" in _evaluate_cli(tmp_path)

@@ -50,11 +50,44 @@ def test_calvin_layout(dataset):
 
 
 def test_evaluation_sentences_never_in_data(dataset):
-    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS
+    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS, evaluation_sentences
 
+    assert dataset[1].instructions == "desk"
+    assert json.loads((dataset[0] / "collect.json").read_text())["instructions"] == "desk"
+    calvin = evaluation_sentences("calvin")
     ann = np.load(dataset[0] / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
     for sentence, task in zip(ann["language"]["ann"], ann["language"]["task"]):
-        assert sentence != EVAL_INSTRUCTIONS[task] and sentence in TRAIN_INSTRUCTIONS[task]
+        assert sentence != EVAL_INSTRUCTIONS[task] and sentence in TRAIN_INSTRUCTIONS[task] and sentence != calvin[task]
+
+
+def test_calvin_training_sentences_by_default_on_the_same_frames(dataset, tmp_path):
+    """The default annotates with CALVIN's training sentences; only the sentences differ from the desk set's."""
+    from el3dd_core.tasks.instructions import evaluation_sentences, training_sentences
+
+    out, desk_cfg, _ = dataset
+    cfg = CollectConfig(episodes=1, seed=desk_cfg.seed, chain_length=desk_cfg.chain_length)
+    assert cfg.instructions == "calvin"
+    collect(tmp_path / "c", cfg)
+    assert json.loads((tmp_path / "c" / "collect.json").read_text())["instructions"] == "calvin"
+    train, val = training_sentences("calvin"), evaluation_sentences("calvin")
+    meta = json.loads((tmp_path / "c" / ".episodes" / "ep_000000.json").read_text())
+    assert meta["annotations"]
+    for a in meta["annotations"]:
+        assert a["ann"] in train[a["task"]] and a["ann"] != val[a["task"]]
+    desk = json.loads((out / ".episodes" / "ep_000000.json").read_text())
+    assert (meta["chain"], meta["end"]) == (desk["chain"], desk["end"])
+    assert [a["indx"] for a in meta["annotations"]] == [a["indx"] for a in desk["annotations"]]
+    with pytest.raises(CollectError, match="annotated with --instructions calvin .*resume with --instructions calvin"):
+        collect(tmp_path / "c", CollectConfig(episodes=1, seed=desk_cfg.seed, chain_length=1, instructions="desk"))
+    with pytest.raises(CollectError, match="annotated with --instructions desk"):  # the dataset fixture's
+        collect(out, CollectConfig(episodes=2, seed=desk_cfg.seed, chain_length=1))
+    manifest = json.loads((tmp_path / "c" / "collect.json").read_text())  # a manifest from before the option: desk
+    del manifest["instructions"]
+    (tmp_path / "c" / "collect.json").write_text(json.dumps(manifest))
+    with pytest.raises(CollectError, match="annotated with --instructions desk"):
+        collect(tmp_path / "c", cfg)
+    with pytest.raises(CollectError, match="--instructions must be calvin or desk, got 'own'"):
+        CollectConfig(episodes=1, instructions="own")
 
 
 def test_resume_skips_finished_and_is_deterministic(dataset, tmp_path):
@@ -94,6 +127,10 @@ def test_cli_bad_input_is_one_line(tmp_path):
                         "--recoveries", "2"], capture_output=True, text=True)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 1 and len(lines) == 1 and "--recoveries must be in 0..1" in lines[0]
+    r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "1",
+                        "--instructions", "paraphrases"], capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and "--instructions must be calvin or desk" in lines[0]
 
 
 def test_skill_segments_run_past_success_on_the_same_frames(dataset, tmp_path):

@@ -99,3 +99,15 @@ def test_a_resumed_demo_policy_keeps_the_rate_it_started_with(tmp_path):
     (tmp_path / "policy" / "train_config.json").write_text("{not json")
     with pytest.raises(ValueError, match="train_config.json: not a train-ldm run config"):
         started_lr(tmp_path / "policy", 6e-4)  # one line naming the file, not a traceback
+
+
+def test_a_demo_collected_before_the_instruction_sets_resumes_with_the_desks(tmp_path):
+    from el3dd_core.demo import _instruction_set
+
+    raw = tmp_path / "raw"
+    assert _instruction_set(raw) == "calvin"  # a new demo: CALVIN's sentences, to collect and to evaluate
+    raw.mkdir()
+    (raw / "collect.json").write_text(json.dumps({"format": "el3dd-collect/1", "seed": 0}))
+    assert _instruction_set(raw) == "desk"
+    (raw / "collect.json").write_text(json.dumps({"format": "el3dd-collect/1", "seed": 0, "instructions": "calvin"}))
+    assert _instruction_set(raw) == "calvin"

@@ -16,7 +16,7 @@ from el3dd_core.evaluation.envs import DeskEvalEnv, EnvError
 from el3dd_core.evaluation.results import ResultsError, merge, read_chains, summarize
 from el3dd_core.evaluation.rollout import run_chain
 from el3dd_core.evaluation.runner import EvalConfig, evaluate
-from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS
+from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS, TRAIN_INSTRUCTIONS, evaluation_sentences
 from el3dd_core.tasks.symbolic import evaluation_chains
 
 
@@ -171,7 +171,9 @@ def test_policy_evaluation_and_recording(tiny_policy, tmp_path):
     s = evaluate(EvalConfig(policy=str(tiny_policy), chains=2, step_budget=12, inference_steps=2, record=(1,)), tmp_path)
     assert s["chains"] == 2 and s["errors"] == 0
     with h5py.File(tmp_path / "recordings" / "chain_0001.h5", "r") as h:
-        assert h.attrs["format"] == "el3dd-eval-chain"
+        assert h.attrs["format"] == "el3dd-eval-chain" and h.attrs["instruction_set"] == "calvin"
+        calvin = evaluation_sentences("calvin")
+        assert list(h.attrs["instructions"]) == [calvin[t] for t in h.attrs["chain"]]
         assert h["rgb_static"].shape == (13, 200, 200, 3) and h["depth_gripper"].shape == (13, 84, 84)
         assert h["plans"].shape[1:] == (19, 4) and h["plan_frames"][0] == 0
 
@@ -271,6 +273,7 @@ def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     (["random", "--plan-pace", "0"], "--plan-pace must be a positive"),
     (["random", "--sampler", "euler"], "--sampler must be one of"),
     (["random", "--sampler", "ddim-zero", "--candidates", "2"], "--candidates must be 1"),
+    (["random", "--instructions", "held-out"], "--instructions must be calvin or desk, got 'held-out'"),
 ])
 def test_cli_bad_input(tmp_path, args, problem):
     (tmp_path / "empty").mkdir()
@@ -343,3 +346,53 @@ def test_chains_are_stamped_with_the_numerics_context_and_merges_keep_every_cont
     (tmp_path / "s1" / "numerics.json").write_text("[1, 2")
     with pytest.raises(ResultsError, match="numerics.json: not JSON"):
         merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "m3")
+
+
+def test_subtasks_hear_calvins_validation_sentences_by_default_and_results_say_so(tmp_path):
+    calvin, desk = evaluation_sentences("calvin"), evaluation_sentences("desk")
+    for name, sentences in (("calvin", calvin), ("desk", desk)):
+        cfg = EvalConfig(policy="zero", chains=2, step_budget=2, **({} if name == "calvin" else {"instructions": name}))
+        s = evaluate(cfg, tmp_path / name)
+        assert s["instructions"] == s["config"]["instructions"] == name == cfg.pinned()["instructions"]
+        results = json.loads((tmp_path / name / "results.json").read_text())
+        assert results["instructions"] == name and results["config"]["instructions"] == name
+        for r in read_chains(tmp_path / name / "chains-0-of-1.jsonl"):
+            assert r["instructions"] == name
+            assert [sub["instruction"] for sub in r["subtasks"]] == [sentences[sub["task"]] for sub in r["subtasks"]]
+    assert EvalConfig(policy="zero").instructions == "calvin"
+    assert sum(calvin[t] != desk[t] for t in calvin) == 22
+
+
+def test_another_instruction_set_neither_resumes_nor_merges(tmp_path):
+    base = dict(policy="zero", chains=2, step_budget=2)
+    evaluate(EvalConfig(**base), tmp_path / "c")
+    with pytest.raises(ResultsError, match=r"holds an evaluation with --instructions calvin \(CALVIN's validation "
+                                           r"sentences\), not --instructions desk .*--instructions calvin$"):
+        evaluate(EvalConfig(**base, instructions="desk"), tmp_path / "c")
+    # A folder from before the option was told the desk's sentences: it resumes with desk, not calvin.
+    old = tmp_path / "old"
+    evaluate(EvalConfig(**base, instructions="desk", shard=(1, 2)), old)
+    cfg = json.loads((old / "eval_config.json").read_text())
+    (old / "eval_config.json").write_text(json.dumps({k: v for k, v in cfg.items() if k != "instructions"}))
+    with pytest.raises(ResultsError, match="holds an evaluation with --instructions desk"):
+        evaluate(EvalConfig(**base, shard=(1, 2)), old)
+    assert evaluate(EvalConfig(**base, instructions="desk", shard=(1, 2)), old)["instructions"] == "desk"
+    evaluate(EvalConfig(**base, shard=(0, 2)), tmp_path / "c0")
+    with pytest.raises(ResultsError, match=r"old: evaluated with --instructions desk .* with --instructions calvin"):
+        merge([tmp_path / "c0", old], tmp_path / "m")
+    evaluate(EvalConfig(**base, instructions="desk", shard=(0, 2)), tmp_path / "d0")
+    assert merge([tmp_path / "d0", old], tmp_path / "m")["instructions"] == "desk"
+    res = CliRunner().invoke(app, ["merge-eval", str(tmp_path / "c0"), str(old), "--out", str(tmp_path / "m2")])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 1 and len(lines) == 1 and "--instructions desk" in lines[0] and "Traceback" not in res.output
+
+
+def test_cli_names_the_instruction_set(tmp_path):
+    r = CliRunner()
+    res = r.invoke(app, ["evaluate", "zero", "--chains", "1", "--step-budget", "2", "--out", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    assert "--instructions calvin (CALVIN's validation sentences)" in res.output
+    res = r.invoke(app, ["evaluate", "zero", "--chains", "1", "--step-budget", "2", "--instructions", "desk",
+                         "--out", str(tmp_path / "c")])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 1 and len(lines) == 1 and "use another --out or --instructions calvin" in lines[0]

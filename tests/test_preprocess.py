@@ -414,7 +414,7 @@ def test_paraphrases_are_every_training_sentence_of_each_task_and_are_embedded(p
 
     _, dst, meta = processed
     table = json.loads((dst / "paraphrases.json").read_text())
-    assert table["source"] == "annotations + desk training paraphrases"
+    assert table["source"] == "annotations + the desk training sentences"
     recorded = json.loads((dst / "instructions.json").read_text())
     assert set(table["tasks"]) == {v["task"] for v in recorded.values()}
     for task, sentences in table["tasks"].items():
@@ -432,6 +432,22 @@ def test_paraphrases_of_a_calvin_split_are_its_own_annotations(tmp_path):
     assert write_paraphrases(tmp_path, tmp_path, summaries) == {"open_drawer": ["open it", "pull the handle"],
                                                                 "turn_on_led": ["press the button"]}
     assert json.loads((tmp_path / "paraphrases.json").read_text())["source"] == "annotations"
+
+
+def test_paraphrases_of_a_desk_split_come_from_the_set_it_was_annotated_with(tmp_path):
+    """``collect --instructions calvin`` data trains on CALVIN's training sentences, never the desk's."""
+    from el3dd_core.data.preprocess import write_paraphrases
+    from el3dd_core.tasks.instructions import TRAIN_INSTRUCTIONS, evaluation_sentences, training_sentences
+
+    calvin = training_sentences("calvin")
+    summaries = [{"task": "open_drawer", "instruction": calvin["open_drawer"][0]}]
+    (tmp_path / "collect.json").write_text(json.dumps({"instructions": "calvin"}))
+    table = write_paraphrases(tmp_path, tmp_path, summaries)
+    assert set(table["open_drawer"]) == set(calvin["open_drawer"])
+    assert evaluation_sentences("calvin")["open_drawer"] not in table["open_drawer"]
+    (tmp_path / "collect.json").write_text(json.dumps({}))  # a manifest from before the option: the desk's
+    assert set(write_paraphrases(tmp_path, tmp_path, summaries)["open_drawer"]) == (
+        set(TRAIN_INSTRUCTIONS["open_drawer"]) | {calvin["open_drawer"][0]})
 
 
 def test_paraphrase_draws_stay_in_the_task_vary_by_round_and_share_one_sentence(processed):

@@ -90,7 +90,7 @@ train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
 import pathlib, torch.distributed as dist
 assert not dist.is_initialized(), "train left its process group alive"
 assert (pathlib.Path(sys.argv[2]) / "final" / "model.safetensors").exists(), "returned before rank 0 saved"
-""" % TINY
+""" % {**TINY, "layout": "compact"}  # no dropout: 3DDA's language layers draw their masks per process
 
 
 @pytest.mark.parametrize("compile_mode", ["eager", pytest.param("compiled", marks=pytest.mark.slow)])
@@ -484,7 +484,7 @@ def test_rank_slices_of_noise_draws_average_to_the_global_batch(h5data):
     meta = json.loads((h5data / "meta.json").read_text())
     emb = meta["embeddings"][0]
     ds = EpisodeDataset(h5data, DatasetConfig(embeddings=(emb,)))
-    cfg = PolicyConfig(**TINY)
+    cfg = PolicyConfig(**{**TINY, "layout": "compact"})  # no dropout: the slices' masks would differ from the batch's
     cfg.text_dim = int(ds[0][f"text_{emb}"].shape[-1])
     torch.manual_seed(0)
     m = DiffuserActor(cfg).train()
@@ -509,9 +509,11 @@ def test_rank_slices_of_noise_draws_average_to_the_global_batch(h5data):
 
 def test_compiled_training_matches_eager(h5data, tmp_path):
     """``compile="compiled"`` (torch.compile of the training step) learns what eager learns, to rounding,
-    and a run resumes in either mode."""
+    and a run resumes in either mode. Without dropout: compiled code draws its dropout masks from its own
+    generator, so 3DDA's blocks train the same in distribution only."""
     from torch._dynamo.utils import counters
 
+    TINY = {**globals()["TINY"], "layout": "compact"}
     eager = train(h5data, tmp_path / "eager", _cfg(steps=3, val_every=0), policy_config=PolicyConfig(**TINY))
     counters.clear()
     train(h5data, tmp_path / "compiled", _cfg(steps=2, val_every=0, compile="compiled"), policy_config=PolicyConfig(**TINY))
@@ -566,3 +568,26 @@ def test_validation_builds_no_autograd_graph(h5data, tmp_path, monkeypatch):
     monkeypatch.setattr(DiffuserActor, "sample", spy)
     train(h5data, tmp_path / "run", _cfg(steps=2, val_every=2, val_fraction=0.5), policy_config=PolicyConfig(**TINY))
     assert seen and not any(seen)
+
+
+def test_resume_is_bit_exact_with_3ddas_decay_exemption(h5data, tmp_path):
+    """Two param groups (3DDA's: biases without decay): the optimizer state is saved and restored by
+    name in the optimizer's own order, so the resume still equals the uninterrupted run."""
+    _resumed_equals_uninterrupted(h5data, tmp_path, weight_decay_exempt="biases", val_every=0)
+
+
+def test_3ddas_decay_exemption_leaves_exactly_the_biases_undecayed():
+    from el3dd_core.policy.modeling import DiffuserActor
+    from el3dd_core.training.checkpoint import make_optimizer
+
+    model = DiffuserActor(PolicyConfig(**TINY))
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    opt = make_optimizer(named, 1e-3, 0.5, "biases")
+    decayed, exempt = opt.param_groups
+    assert decayed["weight_decay"] == 0.5 and exempt["weight_decay"] == 0.0
+    names = {id(p): n for n, p in named}
+    assert {names[id(p)] for p in exempt["params"]} == {n for n, _ in named if "bias" in n}
+    assert any(n.endswith("norm.weight") for n in (names[id(p)] for p in decayed["params"]))  # as in 3DDA
+    assert TrainConfig(preset="3dda-calvin").weight_decay_exempt == "biases" and _cfg().weight_decay_exempt == "none"
+    with pytest.raises(ValueError, match="weight_decay_exempt must be one of"):
+        _cfg(weight_decay_exempt="norms")

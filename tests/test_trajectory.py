@@ -34,9 +34,10 @@ def _from_rest():
 
 
 def test_keyposes_keep_the_min_gap_from_a_segment_that_starts_at_rest():
-    """3DDA's rule (the default) puts the first keypose where the arm sets off (frame 1 or 2: the
-    largest acceleration), so the sample observed at rest is trained to move a few millimetres;
-    "gap" keeps acceleration keyposes 5 frames from the start. Gripper changes stay keyposes anywhere."""
+    """Without a gap from the start (``start="3dda"``, the default, as 3DDA) the first keypose is where
+    the arm sets off (frame 1 or 2: the largest acceleration), so the sample observed at rest is
+    trained to move a few millimetres; "gap" keeps acceleration keyposes 5 frames from the start.
+    Gripper changes stay keyposes anywhere."""
     pos, grip = _from_rest()
     old = keyposes(pos, grip)
     np.testing.assert_array_equal(old, keyposes(pos, grip, start="3dda"))

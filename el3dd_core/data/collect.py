@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from el3dd_core.io import atomic_path, write_json
-from el3dd_core.tasks.instructions import TRAIN_INSTRUCTIONS
+from el3dd_core.tasks.instructions import INSTRUCTION_SETS, training_sentences
 from el3dd_core.tasks.symbolic import TASK_NAMES, initial_states, is_valid_chain, state_to_scene_obs
 
 FRAMES_PER_EPISODE = 2000  # > 5 subtasks x 360 steps
@@ -59,6 +59,11 @@ class CollectConfig:
         recovery and not the miss. Why: evaluated desk policies miss grasps by a few centimetres and
         then pull with an empty gripper for the rest of the subtask, a state their demonstrations
         never show (docs/desk-quality-log.md, session 22). 0 = none (the data of earlier versions).
+    instructions: the sentences a subtask's annotation is drawn from, one at random per subtask:
+        "calvin" (CALVIN's training annotations, ``new_playtable.yaml``, 7 to 20 per task; never one of
+        CALVIN's validation sentences, which ``evaluate`` gives by default) or "desk" (el3dd's ten
+        paraphrases per task; never its held-out sentences, which ``evaluate --instructions desk`` gives).
+        Only the sentences depend on it: the chains, start states and frames are the same.
     """
 
     episodes: int
@@ -67,8 +72,11 @@ class CollectConfig:
     subtask_steps: int = 360  # CALVIN's per-subtask budget
     segment_end: str = "success"
     recoveries: float = 0.0
+    instructions: str = "calvin"
 
     def __post_init__(self):
+        if self.instructions not in INSTRUCTION_SETS:
+            raise CollectError(f"--instructions must be {' or '.join(INSTRUCTION_SETS)}, got {self.instructions!r}")
         if not 0.0 <= self.recoveries <= 1.0:
             raise CollectError(f"--recoveries must be in 0..1, got {self.recoveries}")
         if self.segment_end not in SEGMENT_ENDS:
@@ -134,6 +142,7 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
         first = index * FRAMES_PER_EPISODE
         frame = first
         annotations = []
+        sentences = training_sentences(cfg.instructions)
         # The misses draw from their own stream, so the chains and sentences are those of recoveries=0.
         miss_rng = np.random.default_rng([cfg.seed, index, 1])
 
@@ -181,7 +190,7 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
                     offset = None
             if last_done is None:
                 break
-            sentence = TRAIN_INSTRUCTIONS[task][int(rng.integers(len(TRAIN_INSTRUCTIONS[task])))]
+            sentence = sentences[task][int(rng.integers(len(sentences[task])))]
             annotations.append({"task": task, "ann": sentence, "indx": [start_frame, last_done],
                                 **({"recovery": [float(v) for v in offset]} if offset is not None else {})})
         meta = {"index": index, "start": first, "end": frame - 1, "initial_state": state, "chain": chain, "annotations": annotations}
@@ -197,6 +206,9 @@ def _worker(args) -> dict:
     return record_episode(Path(out), cfg, index)
 
 
+LEGACY_INSTRUCTIONS = "desk"  # what a manifest from before --instructions was annotated with
+
+
 def check_out_dir(out: Path, cfg: CollectConfig) -> None:
     manifest = out / "collect.json"
     if manifest.exists():
@@ -204,6 +216,8 @@ def check_out_dir(out: Path, cfg: CollectConfig) -> None:
             have = json.loads(manifest.read_text())
         except json.JSONDecodeError as e:
             raise CollectError(f"{manifest}: not valid JSON ({e.msg})") from None
+        if not isinstance(have, dict):
+            raise CollectError(f"{manifest}: not an el3dd collect manifest")
         if have.get("format") != FORMAT or have.get("seed") != cfg.seed or have.get("chain_length") != cfg.chain_length \
                 or have.get("subtask_steps") != cfg.subtask_steps \
                 or have.get("segment_end", "success") != cfg.segment_end \
@@ -211,6 +225,10 @@ def check_out_dir(out: Path, cfg: CollectConfig) -> None:
             raise CollectError(f"{out}: holds a different dataset ({manifest.name} says seed={have.get('seed')}, "
                                f"chain_length={have.get('chain_length')}, segment_end={have.get('segment_end', 'success')}, "
                                f"recoveries={have.get('recoveries', 0.0)}); choose another --out")
+        had = have.get("instructions", LEGACY_INSTRUCTIONS)
+        if had != cfg.instructions:
+            raise CollectError(f"{out}: holds a dataset annotated with --instructions {had} ({manifest.name}), "
+                               f"not {cfg.instructions}; resume with --instructions {had} or choose another --out")
     elif out.exists() and any(out.iterdir()):
         raise CollectError(f"{out}: folder is not empty and holds no el3dd collect manifest; choose another --out")
 

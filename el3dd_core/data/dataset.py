@@ -52,6 +52,12 @@ class DatasetConfig:
         the held-out one (docs/desk-quality-log.md, session 15): it had learnt the sentences, not the task.
     rotation_target: "relative" (3DDA), "world" or "yaw-relative": the frame of the targets' rotations
         (``PolicyConfig.rotation_target``).
+    euler_convention: how a "relative" target's Euler difference becomes its 6D rotation
+        (``PolicyConfig.euler_convention``): "extrinsic-xyz" (pybullet's, as preprocess stores it) or
+        "intrinsic-xyz" (3DDA's Rx Ry Rz: the stored difference is read back and turned that way).
+    history: gripper poses per sample (``PolicyConfig.history``), oldest first, the observed one
+        last: as 3DDA's CALVIN dataset gives them, the poses at the segment's previous interval
+        starts (keyposes), the earliest repeated where there are fewer.
     model_image_size: the policy's input side (``PolicyConfig.image_size``): images and points are
         resized to it here, by the same interpolation the policy applies to larger inputs (per sample;
         it gives what the batched call gives, bit for bit), instead of in every training step. Why:
@@ -77,8 +83,14 @@ class DatasetConfig:
     instructions: str = "recorded"
     model_image_size: int | None = None
     rotation_target: str = "relative"
+    euler_convention: str = "extrinsic-xyz"
+    history: int = 1
 
     def __post_init__(self):
+        if self.history < 1:
+            raise ValueError(f"history must be >= 1, got {self.history}")
+        if self.euler_convention not in ("extrinsic-xyz", "intrinsic-xyz"):
+            raise ValueError(f"euler_convention must be 'extrinsic-xyz' or 'intrinsic-xyz', got {self.euler_convention!r}")
         if self.model_image_size is not None and self.model_image_size < 1:
             raise ValueError(f"model_image_size must be >= 1 (or None), got {self.model_image_size}")
         from el3dd_core.geometry.trajectory import ROTATION_TARGETS
@@ -118,6 +130,15 @@ def lift_depth(depth: torch.Tensor, K: torch.Tensor, T_world_cam: torch.Tensor) 
     return (T_world_cam.to(depth.dtype) @ cam)[:, :3].reshape(b, 3, h, w)
 
 
+def intrinsic_relative(traj: np.ndarray) -> np.ndarray:
+    """(P, 9) relative targets (xyz, 6D of the wrapped Euler difference under pybullet's convention)
+    -> the same difference turned into a rotation by 3DDA's Rx Ry Rz."""
+    from el3dd_core.geometry.rotations import intrinsic_xyz_to_matrix, matrix_to_6d, matrix_to_euler, sixd_to_matrix
+
+    delta = matrix_to_euler(sixd_to_matrix(traj[:, 3:]))
+    return np.concatenate([traj[:, :3], matrix_to_6d(intrinsic_xyz_to_matrix(delta))], -1)
+
+
 class EpisodeDataset(torch.utils.data.Dataset):
     def __init__(self, root: str | os.PathLike, cfg: DatasetConfig | None = None, files: list[str] | None = None, seed: int = 0):
         self.root = Path(root)
@@ -129,11 +150,17 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self.files = list(files if files is not None else self.meta["files"])
         # Datasets written before the choice existed have state targets (3DDA's).
         self.target_source = self.meta.get("targets", "states")
+        # Targets computed here (frames off the interval starts, another num_poses) are filled in
+        # between frames as preprocess filled in the stored ones; before the choice: step and slerp.
+        self.interpolation = {"gripper_interpolation": self.meta.get("gripper_interpolation", "step"),
+                              "rotation_interpolation": self.meta.get("rotation_interpolation", "slerp")}
         self.index: list[tuple[int, int, int]] = []
+        self.starts: list[np.ndarray] = []  # each file's interval starts: where its history poses come from
         for fi, name in enumerate(self.files):
             with h5py.File(self.root / name, "r") as h:
                 keys = h["keyposes"][:]
             intervals = sample_intervals(keys)
+            self.starts.append(np.array([s for s, _ in intervals], dtype=np.int64))
             if self.cfg.observations == "frames":
                 self.index += [(fi, t, e) for s, e in intervals for t in range(s, e)]
             elif self.cfg.observations == "mixed":
@@ -324,10 +351,18 @@ class EpisodeDataset(torch.utils.data.Dataset):
                 turned = rotations_from_relative(traj[:, 3:], robot[s, 3:6], self.cfg.rotation_target)
                 tg = {**tg, "trajectory": np.concatenate([traj[:, :3], turned], -1)}
         else:
-            tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source, self.cfg.rotation_target)
+            tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source, self.cfg.rotation_target,
+                                **self.interpolation)
+        if self.cfg.rotation_target == "relative" and self.cfg.euler_convention == "intrinsic-xyz":
+            tg = {**tg, "trajectory": intrinsic_relative(np.asarray(tg["trajectory"], dtype=np.float64))}
+        frames = [s]
+        if self.cfg.history > 1:
+            before = self.starts[fi][self.starts[fi] < s][-(self.cfg.history - 1):].tolist()
+            frames = before + [s]
+            frames = [frames[0]] * (self.cfg.history - len(frames)) + frames
         sample = {
             "pcd": pts,
-            "curr_gripper": torch.from_numpy(gripper_state(robot[s]))[None],
+            "curr_gripper": torch.from_numpy(np.stack([gripper_state(robot[f]) for f in frames])),
             "trajectory": torch.from_numpy(np.asarray(tg["trajectory"], dtype=np.float32)),
             "trajectory_open": torch.from_numpy(np.asarray(tg["open"], dtype=np.float32))[:, None],
             "trajectory_abs_xyz": torch.from_numpy(np.asarray(tg["abs_xyz"], dtype=np.float32)),

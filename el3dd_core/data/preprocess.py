@@ -18,7 +18,8 @@ import numpy as np
 
 from el3dd_core.data.embeddings import embedding_file, write_embeddings
 from el3dd_core.data.calvin_split import DataError, Segment, check_task, read_frame, read_segments, resolve_split, scene_of
-from el3dd_core.geometry.trajectory import KEYPOSE_STARTS, TARGET_SOURCES, keyposes, sample_intervals, sample_targets
+from el3dd_core.geometry.trajectory import (GRIPPER_INTERPOLATIONS, KEYPOSE_RULES, KEYPOSE_STARTS, ROTATION_INTERPOLATIONS,
+                                            TARGET_SOURCES, keyposes, sample_intervals, sample_targets)
 from el3dd_core.io import atomic_path, write_json
 from el3dd_core.sim import cameras as C
 
@@ -32,9 +33,20 @@ class PreprocessConfig:
     """targets: what the trajectory targets resample: "actions" (the commanded absolute poses, which
     is what a policy's output is executed as) or "states" (3DDA: the observed TCP poses, which lag
     the commands and stop one step short of each segment's success). See ``sample_targets``.
-    keypose_start: "3dda" (3DDA's keypose rule, exactly) or "gap" (also no acceleration keypose within
-    5 frames of a segment's first frame). See ``keyposes``: from rest, 3DDA's rule makes the first
-    sample of a segment a step of a few centimetres."""
+    keypose_start: "3dda" (as 3DDA: no gap from a segment's first frame) or "gap" (also no acceleration
+    keypose within 5 frames of a segment's first frame). See ``keyposes``: from rest, without the gap
+    the first sample of a segment is a step of a few centimetres.
+    keypose_rule: which acceleration peaks become keyposes: "largest-peaks" (el3dd's reading of 3DDA's
+    rule, largest first; the default, with which the desk recipe was measured) or "3dda" (3D Diffuser
+    Actor's ``keypoint_discovery`` exactly: in time order, each peak 5 frames after the last kept).
+    See ``keyposes``.
+    gripper_interpolation: the gripper targets between frames: "step" (0/1, the default) or "linear"
+    (3DDA: fractional between a change's two frames). See ``resample``.
+    rotation_interpolation: the rotation targets between frames: "slerp" (the default) or
+    "euler-spline" (3DDA: a cubic spline through each recorded Euler angle). See ``resample``.
+    With ``targets="states"``, ``keypose_rule="3dda"``, ``gripper_interpolation="linear"`` and
+    ``rotation_interpolation="euler-spline"`` the targets are computed as 3DDA computes its CALVIN ones.
+    Every one of these is written to meta.json and each episode, and resuming with others is refused."""
 
     split: str = "training"
     num_poses: int = 20  # resampled poses per keypose-to-keypose trajectory, the first then dropped
@@ -42,6 +54,9 @@ class PreprocessConfig:
     compression: str = "lzf"
     targets: str = "actions"
     keypose_start: str = "3dda"
+    keypose_rule: str = "largest-peaks"
+    gripper_interpolation: str = "step"
+    rotation_interpolation: str = "slerp"
 
     def __post_init__(self):
         if self.split not in ("training", "validation"):
@@ -54,6 +69,27 @@ class PreprocessConfig:
             raise DataError(f"--targets must be {' or '.join(TARGET_SOURCES)}, got {self.targets!r}")
         if self.keypose_start not in KEYPOSE_STARTS:
             raise DataError(f"--keypose-start must be {' or '.join(KEYPOSE_STARTS)}, got {self.keypose_start!r}")
+        if self.keypose_rule not in KEYPOSE_RULES:
+            raise DataError(f"--keypose-rule must be {' or '.join(KEYPOSE_RULES)}, got {self.keypose_rule!r}")
+        if self.gripper_interpolation not in GRIPPER_INTERPOLATIONS:
+            raise DataError(f"--gripper-interpolation must be {' or '.join(GRIPPER_INTERPOLATIONS)}, "
+                            f"got {self.gripper_interpolation!r}")
+        if self.rotation_interpolation not in ROTATION_INTERPOLATIONS:
+            raise DataError(f"--rotation-interpolation must be {' or '.join(ROTATION_INTERPOLATIONS)}, "
+                            f"got {self.rotation_interpolation!r}")
+
+    def settings(self) -> dict:
+        """The settings that change what is written, by their meta.json / summary keys."""
+        return {"num_poses": self.num_poses, "targets": self.targets, "keypose_start": self.keypose_start,
+                "keypose_rule": self.keypose_rule, "gripper_interpolation": self.gripper_interpolation,
+                "rotation_interpolation": self.rotation_interpolation}
+
+
+# Each setting's CLI flag, and the value that data written before the setting existed was made with.
+_SETTINGS = {"num_poses": ("--num-poses", None), "targets": ("--targets", "states"),
+             "keypose_start": ("--keypose-start", "3dda"), "keypose_rule": ("--keypose-rule", "largest-peaks"),
+             "gripper_interpolation": ("--gripper-interpolation", "step"),
+             "rotation_interpolation": ("--rotation-interpolation", "slerp")}
 
 
 @dataclass
@@ -73,7 +109,7 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
     frames = [read_frame(split_dir, f) for f in range(seg.start, seg.end + 1)]
     stack = {k: np.stack([f[k] for f in frames]) for k in IMAGE_KEYS + VECTOR_KEYS}
     robot = stack["robot_obs"]
-    keys = keyposes(robot[:, :3], robot[:, 14] > 0, start=cfg.keypose_start)
+    keys = keyposes(robot[:, :3], robot[:, 14] > 0, start=cfg.keypose_start, rule=cfg.keypose_rule)
     t = len(frames)
     static_K = np.broadcast_to(C.STATIC.intrinsics, (t, 3, 3))
     gripper_K = np.broadcast_to(C.GRIPPER.intrinsics, (t, 3, 3))
@@ -100,19 +136,23 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
             h.create_dataset("keyposes", data=keys)
             # Training targets, precomputed so that a training step only reads them.
             pairs = sample_intervals(keys)
-            targets = [sample_targets(robot, a, b, cfg.num_poses, stack["actions"], cfg.targets) for a, b in pairs]
+            targets = [sample_targets(robot, a, b, cfg.num_poses, stack["actions"], cfg.targets,
+                                      gripper_interpolation=cfg.gripper_interpolation,
+                                      rotation_interpolation=cfg.rotation_interpolation) for a, b in pairs]
             g = h.create_group("targets")
             g.attrs["num_poses"] = cfg.num_poses
             g.attrs["source"] = cfg.targets
             g.attrs["keypose_start"] = cfg.keypose_start
+            g.attrs["keypose_rule"] = cfg.keypose_rule
+            g.attrs["gripper_interpolation"] = cfg.gripper_interpolation
+            g.attrs["rotation_interpolation"] = cfg.rotation_interpolation
             g.create_dataset("start", data=np.array([a for a, _ in pairs], dtype=np.int64))
             g.create_dataset("end", data=np.array([b for _, b in pairs], dtype=np.int64))
             for k in ("trajectory", "open", "abs_xyz"):
                 g.create_dataset(k, data=np.stack([tg[k] for tg in targets]).astype(np.float32))
     rel = np.concatenate([tg["trajectory"][:, :3] for tg in targets]) if targets else np.zeros((1, 3))
     lo, hi = rel.min(0), rel.max(0)
-    return {"index": seg.index, "file": str(out.relative_to(dst)), "frames": t, "task": seg.task,
-            "num_poses": cfg.num_poses, "targets": cfg.targets, "keypose_start": cfg.keypose_start,
+    return {"index": seg.index, "file": str(out.relative_to(dst)), "frames": t, "task": seg.task, **cfg.settings(),
             "instruction": seg.instruction, "keyposes": len(keys), "rel_min": lo.tolist(), "rel_max": hi.tolist(),
             "actions_sum": stack["actions"].sum(0).tolist(), "actions_sq": (stack["actions"] ** 2).sum(0).tolist(),
             "actions_min": stack["actions"].min(0).tolist(), "actions_max": stack["actions"].max(0).tolist()}
@@ -189,20 +229,28 @@ def write_paraphrases(split_dir: Path, dst: Path, summaries: list[dict]) -> dict
     paraphrases`` draws from (every one is embedded beside the recorded instructions).
 
     For a CALVIN split they are the annotations it holds for that task. For a split collected from
-    the built-in desk (it has ``collect.json``) they are also all of the desk's training paraphrases
-    of the task (``TRAIN_INSTRUCTIONS``), so data collected before the list grew (three per task, ten
-    since session 15) trains on the whole list. The held-out evaluation sentences are never among them.
+    the built-in desk (it has ``collect.json``) they are also all of the training sentences of the
+    set it was annotated with (``collect --instructions``: CALVIN's training sentences, or the desk's
+    own paraphrases; a manifest without the field was annotated with the desk's), so a collection
+    that drew only some of a task's sentences still trains on all of them. The evaluation sentences
+    of either set are never among them.
     """
     tasks: dict[str, set[str]] = {}
     for s in summaries:
         tasks.setdefault(s["task"], set()).add(s["instruction"])
     source = "annotations"
-    if (split_dir / "collect.json").exists():
-        from el3dd_core.tasks.instructions import TRAIN_INSTRUCTIONS
+    manifest = split_dir / "collect.json"
+    if manifest.exists():
+        from el3dd_core.tasks.instructions import training_sentences
 
-        source = "annotations + desk training paraphrases"
+        try:
+            which = json.loads(manifest.read_text()).get("instructions", "desk")
+        except json.JSONDecodeError as e:
+            raise DataError(f"{manifest}: not valid JSON ({e.msg})") from None
+        source = f"annotations + the {which} training sentences"
+        extra = training_sentences(which)
         for task, sentences in tasks.items():
-            sentences.update(TRAIN_INSTRUCTIONS.get(task, ()))
+            sentences.update(extra.get(task, ()))
     out = {t: sorted(v) for t, v in sorted(tasks.items())}
     write_json(dst / "paraphrases.json", {"source": source, "tasks": out})
     return out
@@ -210,12 +258,17 @@ def write_paraphrases(split_dir: Path, dst: Path, summaries: list[dict]) -> dict
 
 def _check_settings(dst: Path, have: dict, cfg: PreprocessConfig) -> None:
     """Resuming must not mix targets of two settings in one dataset."""
+    want = cfg.settings()
     # Data written before an option existed was made the only way there was then.
-    got = (int(have.get("num_poses", cfg.num_poses)), have.get("targets", "states"), have.get("keypose_start", "3dda"))
-    if got != (cfg.num_poses, cfg.targets, cfg.keypose_start):
-        raise DataError(f"{dst}: holds data preprocessed with --num-poses {got[0]} --targets {got[1]} "
-                        f"--keypose-start {got[2]}; choose another --out for --num-poses {cfg.num_poses} "
-                        f"--targets {cfg.targets} --keypose-start {cfg.keypose_start}")
+    got = {k: have.get(k, want[k] if before is None else before) for k, (_, before) in _SETTINGS.items()}
+    got["num_poses"] = int(got["num_poses"])
+    differ = [k for k in _SETTINGS if got[k] != want[k]]
+    if differ:
+        def flags(values: dict, keys) -> str:
+            return " ".join(f"{_SETTINGS[k][0]} {values[k]}" for k in keys)
+
+        raise DataError(f"{dst}: holds data preprocessed with {flags(got, differ)}, not {flags(want, differ)}; "
+                        f"choose another --out, or resume with its settings ({flags(got, _SETTINGS)})")
 
 
 def _convert(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfig) -> dict | str:
@@ -239,7 +292,7 @@ def _meta(split_dir: Path, dst: Path, cfg: PreprocessConfig, summaries: list[dic
     write_json(dst / "instructions.json", instructions)
     return {
         "schema_version": SCHEMA_VERSION, "source": str(split_dir.resolve()), "split": cfg.split,
-        "num_poses": cfg.num_poses, "targets": cfg.targets, "keypose_start": cfg.keypose_start,
+        **cfg.settings(),
         "segments": len(summaries), "frames": frames,
         "files": [s["file"] for s in summaries], "bad_segments": bad,
         # Relative-to-gripper trajectory bounds padded by 1 cm, as 3DDA pads its CALVIN bounds.

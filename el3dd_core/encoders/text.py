@@ -73,8 +73,22 @@ def load_sbert(spec: str, device: str = "cpu") -> SBertEncoder:
     return SBertEncoder.packaged_minilm(device) if spec == "minilm" else SBertEncoder(spec, device)
 
 
+TOKEN_STYLES = ("open_clip", "3dda")
+
+
 class ClipTextEncoder:
-    def __init__(self, model_name: str = "ViT-B-32", pretrained: str | None = "openai", device: str = "cpu"):
+    """``tokens``: "open_clip" (open_clip's tokenisation: padded with zeros to 77 tokens, the mask marks
+    the sentence) or "3dda" (3D Diffuser Actor's: the sentence with "." appended, tokenised by
+    CLIP's BPE and padded with the end-of-text token to at least 16 tokens, every token attended to,
+    as transformers' ``CLIPTokenizer(padding="max_length")`` with ``model_max_length`` 16 gives
+    it; nickgkan/3d_diffuser_actor, ``online_evaluation_calvin/evaluate_model.py``). The attention
+    is causal, so the sentence's own tokens are the same either way; the padding tokens differ, and
+    3DDA's model reads them."""
+
+    def __init__(self, model_name: str = "ViT-B-32", pretrained: str | None = "openai", device: str = "cpu",
+                 tokens: str = "open_clip"):
+        if tokens not in TOKEN_STYLES:
+            raise EncoderError(f"CLIP token style must be one of {', '.join(TOKEN_STYLES)}, got {tokens!r}")
         import open_clip
 
         try:
@@ -88,21 +102,38 @@ class ClipTextEncoder:
         self.tokenizer = open_clip.get_tokenizer(model_name)
         self.model_name, self.pretrained = model_name, pretrained
         self.width = int(model.ln_final.normalized_shape[0])
+        self.tokens = tokens
         self.spec = {"kind": "clip", "model": model_name, "weights": pretrained}
+        if tokens != "open_clip":
+            self.spec["tokens"] = tokens
 
     @property
     def encoder_id(self) -> str:
         weights = "random" if self.pretrained is None else Path(str(self.pretrained)).name
-        return f"clip:{self.model_name}:{weights}"
+        return f"clip:{self.model_name}:{weights}" + ("" if self.tokens == "open_clip" else f":{self.tokens}")
+
+    DDA_TOKENS = 16
+
+    def _3dda_tokens(self, texts: list[str]) -> torch.Tensor:
+        raw = self.tokenizer([t + "." for t in texts])  # (N, 77): start, BPE, end, zeros
+        eot = int(raw[0][(raw[0] != 0).nonzero()[-1]])
+        lengths = (raw != 0).sum(1)
+        width = max(self.DDA_TOKENS, int(lengths.max()))
+        out = torch.full((len(texts), width), eot, dtype=raw.dtype)
+        for i, n in enumerate(lengths.tolist()):
+            out[i, :n] = raw[i, :n]
+        return out
 
     @torch.inference_mode()
     def encode_tokens(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        """(N, L, D) float32 per-token features and (N, L) bool mask of real tokens."""
+        """(N, L, D) float32 per-token features and (N, L) bool mask of the tokens to attend to."""
         m = self.model
-        tokens = self.tokenizer(list(texts))
-        x = m.token_embedding(tokens) + m.positional_embedding
-        x = m.ln_final(m.transformer(x, attn_mask=m.attn_mask))
-        return x.float().numpy(), (tokens != 0).numpy()
+        tokens = self.tokenizer(list(texts)) if self.tokens == "open_clip" else self._3dda_tokens(list(texts))
+        n = tokens.shape[1]
+        x = m.token_embedding(tokens) + m.positional_embedding[:n]
+        x = m.ln_final(m.transformer(x, attn_mask=m.attn_mask[:n, :n]))
+        mask = (tokens != 0) if self.tokens == "open_clip" else torch.ones_like(tokens, dtype=torch.bool)
+        return x.float().numpy(), mask.numpy()
 
 
 def load_text_encoder(spec: dict):
@@ -110,5 +141,5 @@ def load_text_encoder(spec: dict):
     if spec.get("kind") == "sbert":
         return load_sbert(spec["model"])
     if spec.get("kind") == "clip":
-        return ClipTextEncoder(spec["model"], spec.get("weights"))
+        return ClipTextEncoder(spec["model"], spec.get("weights"), tokens=spec.get("tokens", "open_clip"))
     raise EncoderError(f"unknown text encoder spec {spec!r}")

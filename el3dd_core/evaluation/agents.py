@@ -67,6 +67,7 @@ class PolicyAgent:
         self.instruction = instruction
         self.generator = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
         self.plan: list[tuple] = []
+        self.history: list[np.ndarray] = []  # robot_obs at this subtask's earlier plans (a policy with history > 1)
 
     def _check_images(self, obs: dict) -> None:
         for cam, shape in self.image_shapes.items():
@@ -81,7 +82,8 @@ class PolicyAgent:
             if self.plans == 0:
                 self._check_images(obs)
             out = self.policy.predict(obs, self.instruction, self.generator, self.inference_steps,
-                                      candidates=self.candidates, sampler=self.sampler)
+                                      candidates=self.candidates, sampler=self.sampler, history=self.history)
+            self.history = (self.history + [np.asarray(obs["robot_obs"], dtype=np.float64)])[-8:]
             self.plans += 1
             self.last_plan = np.concatenate([out["xyz"], out["gripper"][:, None]], axis=1)
             keep = paced_indices(np.asarray(obs["robot_obs"])[:6], out["xyz"][: self.replan_every],

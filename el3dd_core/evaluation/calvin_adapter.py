@@ -1,7 +1,7 @@
 """``--env calvin``: the real CALVIN simulator (calvin_env) behind the same interface as the desk.
 
 calvin_env is a git repository, not a package on the registry; a user installs it with
-``pip install --no-deps -e calvin_env`` plus its dependencies (DESIGN §7). The adapter:
+``pip install --no-deps -e calvin_env`` plus its dependencies. The adapter:
 
 * builds the env from a CALVIN split's ``.hydra/merged_config.yaml`` (what CALVIN's own
   evaluation does) or from calvin_env's ``conf/config_data_collection.yaml``, dropping the
@@ -9,6 +9,9 @@ calvin_env is a git repository, not a package on the registry; a user installs i
 * steps physics without rendering and renders only the cameras a policy asks for;
 * judges success with calvin_env's own task oracle (``conf/tasks/new_playtable_tasks.yaml``),
   so the number is CALVIN's number;
+* refuses, with one line, an install without its ``conf/`` or ``data/`` folder, a config of another
+  scene than D (CALVIN's evaluation scene, whose start states ``CALVIN_SPOTS`` holds), and an oracle
+  that does not know one of the 34 tasks (calvin_env's ``Tasks`` would answer "not done" for ever);
 * works around two calvin_env problems: its git-commit lookup fails outside a git clone, and
   after ``close()`` its ``__del__`` disconnects again, which can kill a newer physics client
   that reused the id.
@@ -28,7 +31,12 @@ INSTALL_HINT = ("calvin_env is not installed: clone https://github.com/mees/calv
                 "numpy-quaternion && pip install --no-deps -e calvin_env")
 
 
+EVAL_SCENE = "D"  # CALVIN evaluates on scene D (task_D_D, task_ABC_D); CALVIN_SPOTS are its start states
+TASKS_FILE = Path("conf") / "tasks" / "new_playtable_tasks.yaml"
+
+
 def require_calvin_env():
+    """-> calvin_env's install root (the git clone installed with -e), which holds conf/ and data/."""
     try:
         import calvin_env  # noqa: F401
         import hydra  # noqa: F401
@@ -38,6 +46,66 @@ def require_calvin_env():
     import calvin_env
 
     return Path(calvin_env.__file__).resolve().parents[1]
+
+
+def _check_root(root: Path) -> None:
+    for folder, holds in (("conf", "its hydra configs"), ("data", "the scene and robot models")):
+        if not (root / folder).is_dir():
+            raise EnvError(f"{root / folder}: calvin_env's {folder}/ folder ({holds}) is missing; install calvin_env "
+                           "from its git clone with pip install --no-deps -e")
+    if not (root / TASKS_FILE).is_file():
+        raise EnvError(f"{root / TASKS_FILE}: calvin_env's task oracle config is missing (install calvin_env from its "
+                       "git clone with pip install --no-deps -e)")
+
+
+def _load_tasks(root: Path):
+    """calvin_env's oracle config, checked to know every one of the 34 tasks."""
+    from omegaconf import OmegaConf
+
+    from el3dd_core.tasks.symbolic import TASK_NAMES
+
+    path = root / TASKS_FILE
+    try:
+        cfg = OmegaConf.load(path)
+        known = set(cfg.tasks)
+    except Exception as e:  # yaml and omegaconf errors come in many types
+        raise EnvError(f"{path}: not calvin_env's task oracle config ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    missing = [t for t in TASK_NAMES if t not in known]
+    if missing:
+        raise EnvError(f"{path}: calvin_env's task oracle does not know {len(missing)} of CALVIN's 34 tasks "
+                       f"({', '.join(missing)}); install calvin_env from mees/calvin_env")
+    return cfg
+
+
+def scene_of_config(cfg) -> str | None:
+    """The CALVIN scene (A, B, C or D) whose table a config builds; None when it names none."""
+    import re
+
+    from omegaconf import OmegaConf
+
+    table = OmegaConf.select(cfg, "env.scene_cfg.objects.fixed_objects.table.file", default=None,
+                             throw_on_resolution_failure=False)
+    m = re.search(r"calvin_table_([A-Z])\b", str(table)) if table is not None else None
+    return m.group(1) if m else None
+
+
+def _check_scene(cfg, where) -> None:
+    scene = scene_of_config(cfg)
+    if scene != EVAL_SCENE:
+        what = f"is a config of scene {scene}" if scene else "names no CALVIN table (env.scene_cfg.objects.fixed_objects.table.file)"
+        raise EnvError(f"{where}: {what}; CALVIN's evaluation chains start from scene {EVAL_SCENE}'s states, so give "
+                       f"a split of scene {EVAL_SCENE} (task_D_D or task_ABC_D validation) or no --calvin-config")
+
+
+def check_calvin(calvin_config: str | None = None) -> Path:
+    """Everything ``CalvinEvalEnv`` needs, checked without building it (fast, for the parent process):
+    calvin_env installed with its conf/ and data/, a config of scene D, an oracle that knows the 34 tasks.
+    -> calvin_env's root."""
+    root = require_calvin_env()
+    _check_root(root)
+    _load_config(calvin_config, root)
+    _load_tasks(root)
+    return root
 
 
 def _load_config(calvin_config: str | None, root: Path):
@@ -55,14 +123,20 @@ def _load_config(calvin_config: str | None, root: Path):
             raise EnvError(f"{found}: not a readable hydra config ({e})") from None
         if "env" not in cfg or "cameras" not in cfg:
             raise EnvError(f"{found}: has no env/cameras section (not a CALVIN dataset config)")
+        _check_scene(cfg, found)
         return cfg
     from hydra import compose, initialize_config_dir
 
     conf = root / "conf"
     if not (conf / "config_data_collection.yaml").exists():
         raise EnvError(f"{conf}: calvin_env's conf/ folder is missing (install calvin_env from its git clone, -e)")
-    with initialize_config_dir(config_dir=str(conf), version_base=None):
-        return compose(config_name="config_data_collection", overrides=["cameras=static_and_gripper"])
+    try:
+        with initialize_config_dir(config_dir=str(conf), version_base=None):
+            cfg = compose(config_name="config_data_collection", overrides=["cameras=static_and_gripper"])
+    except Exception as e:  # hydra's errors come in many types
+        raise EnvError(f"{conf}: calvin_env's config does not compose ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    _check_scene(cfg, conf / "config_data_collection.yaml")
+    return cfg
 
 
 class CalvinEvalEnv:
@@ -72,12 +146,14 @@ class CalvinEvalEnv:
     def __init__(self, calvin_config: str | None = None):
         root = require_calvin_env()
         import hydra
-        from omegaconf import OmegaConf, open_dict
+        from omegaconf import open_dict
 
         import calvin_env.envs.play_table_env as pte
 
         pte.get_git_commit_hash = lambda *_: "unknown"  # fails outside a git clone
+        _check_root(root)
         cfg = _load_config(calvin_config, root)
+        tasks_cfg = _load_tasks(root)
         with open_dict(cfg):
             for cam in [c for c in cfg.cameras if c not in ("static", "gripper")]:
                 del cfg.cameras[cam]
@@ -89,7 +165,6 @@ class CalvinEvalEnv:
             if cfg.env.robot_cfg.data_path is None:
                 del cfg.env.robot_cfg.data_path
         self.env = hydra.utils.instantiate(cfg.env, show_gui=False, use_vr=False, use_scene_info=True, use_egl=False)
-        tasks_cfg = OmegaConf.load(root / "conf" / "tasks" / "new_playtable_tasks.yaml")
         self.oracle = hydra.utils.instantiate(tasks_cfg)
         self.cameras = tuple(c.name for c in self.env.cameras)
         self._info = None
@@ -122,6 +197,8 @@ class CalvinEvalEnv:
         return self._info
 
     def completed(self, start, task: str) -> bool:
+        if task not in self.oracle.tasks:  # calvin_env's Tasks would answer "not done" for ever
+            raise EnvError(f"calvin_env's task oracle does not know the task {task!r}")
         return task in self.oracle.get_task_info_for_set(start, self._info, {task})
 
     def close(self) -> None:

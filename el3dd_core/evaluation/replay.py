@@ -28,6 +28,9 @@ def replay_segment(env, path: str | Path, source: str | None = None, anchor: str
     """-> {"task", "success", "steps"} of one segment (an h5 file written by ``el3dd preprocess``).
 
     ``source``: "states" or "actions"; None = what the dataset's own targets were made from.
+    The points between frames are filled in as the dataset's own targets were (its
+    ``gripper_interpolation`` and ``rotation_interpolation``, ``resample``); a fractional gripper
+    target is executed as open above 0.5.
 
     ``anchor``: which gripper pose the relative targets are added to: "recorded" (the pose the
     demonstration had at the observed frame: the targets replayed as absolute poses) or "actual"
@@ -48,6 +51,9 @@ def replay_segment(env, path: str | Path, source: str | None = None, anchor: str
     with h5py.File(path, "r") as h:
         if source is None:  # datasets from before the choice existed have state targets
             source = str(h["targets"].attrs.get("source", "states")) if "targets" in h else "states"
+        attrs = h["targets"].attrs if "targets" in h else {}
+        interpolation = {k: str(attrs.get(k, before)) for k, before in
+                         (("gripper_interpolation", "step"), ("rotation_interpolation", "slerp"))}
         task = str(h.attrs["task"])
         robot, scene, actions = h["robot_obs"][:], h["scene_obs"][:], h["actions"][:]
         keys = h["keyposes"][:]
@@ -55,7 +61,7 @@ def replay_segment(env, path: str | Path, source: str | None = None, anchor: str
     start = env.task_state()
     done, steps = False, 0
     for s, e in sample_intervals(keys):
-        tg = sample_targets(robot, s, e, num_poses, actions, source)
+        tg = sample_targets(robot, s, e, num_poses, actions, source, **interpolation)
         base = robot[s] if anchor == "recorded" else np.asarray(env.observe(())["robot_obs"])
         xyz = tg["trajectory"][:, :3] + base[:3]
         if shortfall > 0:

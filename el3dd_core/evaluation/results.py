@@ -20,6 +20,22 @@ class ResultsError(ValueError):
     pass
 
 
+# What a folder evaluated before a pinned setting existed was evaluated with: before ``instructions``,
+# every subtask was told el3dd's held-out desk sentence.
+LEGACY = {"instructions": "desk"}
+
+
+def with_legacy(config: dict) -> dict:
+    """A pinned config with the settings that folders from before them ran with filled in."""
+    return {**LEGACY, **config}
+
+
+def _instruction_set(name: str) -> str:
+    from el3dd_core.tasks.instructions import INSTRUCTION_SET_NAMES
+
+    return f"--instructions {name} ({INSTRUCTION_SET_NAMES.get(name, 'not an instruction set')})"
+
+
 def chains_file(out: Path, shard: tuple[int, int]) -> Path:
     return Path(out) / f"chains-{shard[0]}-of-{shard[1]}.jsonl"
 
@@ -110,6 +126,7 @@ def summarize(records: list[dict], config: dict, contexts: dict[str, dict] | Non
         "env_steps": sum(r.get("env_steps", 0) for r in records),
         "chain_seconds": sum(r.get("seconds", 0.0) for r in records),
         "numerics": numerics_summary(records, contexts or {}),
+        "instructions": with_legacy(config)["instructions"],
         "config": config,
     }
 
@@ -118,7 +135,11 @@ def check_config(out: Path, config: dict) -> None:
     """Pin the configuration of ``out``; a different one is refused (shards may differ in shard only)."""
     path = Path(out) / "eval_config.json"
     if path.exists():
-        old = json.loads(path.read_text())
+        old = with_legacy(json.loads(path.read_text()))
+        if old["instructions"] != config.get("instructions", old["instructions"]):
+            raise ResultsError(f"{out}: holds an evaluation with {_instruction_set(old['instructions'])}, not "
+                               f"{_instruction_set(config['instructions'])}; use another --out or "
+                               f"--instructions {old['instructions']}")
         diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
         if diff:
             raise ResultsError(f"{out}: holds an evaluation with a different {', '.join(diff)}; "
@@ -137,6 +158,9 @@ def read_evaluation(folder: Path) -> tuple[dict, dict[int, dict]]:
         cfg = json.loads(cfg_path.read_text())
     except json.JSONDecodeError as e:
         raise ResultsError(f"{cfg_path}: not JSON ({e.msg})") from None
+    if not isinstance(cfg, dict):
+        raise ResultsError(f"{cfg_path}: not an evaluation config")
+    cfg = with_legacy(cfg)
     records: dict[int, dict] = {}
     for f in sorted(folder.glob("chains-*-of-*.jsonl")):
         for r in read_chains(f):
@@ -156,9 +180,16 @@ def merge(dirs: list[Path], out: Path) -> dict:
     base = {k: v for k, v in configs[0][1].items() if k != "shard"}
     for d, cfg in configs[1:]:
         other = {k: v for k, v in cfg.items() if k != "shard"}
+        if other["instructions"] != base["instructions"]:
+            raise ResultsError(f"{d}: evaluated with {_instruction_set(other['instructions'])}, {configs[0][0]} with "
+                               f"{_instruction_set(base['instructions'])}; merge the shards of one evaluation")
         if other != base:
             diff = sorted(k for k in set(base) | set(other) if base.get(k) != other.get(k))
             raise ResultsError(f"{d}: evaluated with a different {', '.join(diff)} than {configs[0][0]}")
+    stamped = sorted({r["instructions"] for r in records.values() if "instructions" in r} - {base["instructions"]})
+    if stamped:  # a log copied in from another evaluation
+        raise ResultsError(f"chains told --instructions {stamped[0]} are in folders pinned to --instructions "
+                           f"{base['instructions']}; merge evaluations of one instruction set")
     missing = sorted(set(range(base["chains"])) - set(records))
     if missing:
         raise ResultsError(f"{len(missing)} of {base['chains']} chains have no result yet (first: {missing[0]}); "

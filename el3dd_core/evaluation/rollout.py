@@ -1,7 +1,8 @@
 """One evaluation chain under CALVIN's protocol (DESIGN §6).
 
 Reset once per chain from the symbolic initial state; for each of the 5 subtasks the agent is
-reset with the task's held-out instruction and may take up to ``step_budget`` env steps; the
+reset with the task's sentence of the evaluation's instruction set (CALVIN's validation sentence by
+default, ``el3dd_core.tasks.instructions.evaluation_sentences``) and may take up to ``step_budget`` env steps; the
 oracle compares the state at subtask start with the state after every step; the chain stops at
 the first failure. A chain's randomness comes only from ``(seed, chain index, subtask)``.
 """
@@ -40,7 +41,8 @@ def run_chain(env, agent, index: int, state: dict, chain: tuple, instructions: d
                 if recorder is not None:
                     recorder.add(env, agent, k)
             env_steps += steps
-            record["subtasks"].append({"task": task, "success": done, "steps": steps, "start_pose": pose})
+            record["subtasks"].append({"task": task, "instruction": instructions[task], "success": done, "steps": steps,
+                                       "start_pose": pose})
             if not done:
                 break
             record["success"] += 1
@@ -79,7 +81,7 @@ class ChainRecorder:
             self._seen_plans = plans
             self.plans.append((len(self.frames) - 2, agent.last_plan))  # planned on the previous frame
 
-    def write(self, path: Path, record: dict, instructions: dict) -> None:
+    def write(self, path: Path, record: dict, instructions: dict, instruction_set: str | None = None) -> None:
         import h5py
 
         from el3dd_core.io import atomic_path
@@ -89,6 +91,8 @@ class ChainRecorder:
             h.attrs["version"] = 1
             h.attrs["chain"] = [str(t) for t in record["chain"]]
             h.attrs["instructions"] = [instructions[t] for t in record["chain"]]
+            if instruction_set is not None:
+                h.attrs["instruction_set"] = instruction_set
             h.attrs["success"] = record["success"]
             for key in self.frames[0]:
                 data = np.stack([np.asarray(f[key]) for f in self.frames])

@@ -45,6 +45,10 @@ class EvalConfig:
     device: where a policy runs (``el3dd_core.devices``: auto, cpu, cuda, cuda:N). A GPU evaluation's
         plans agree with the CPU's to rounding, but a closed loop can amplify rounding, so a folder
         evaluated on a GPU resumes and merges with GPU shards only (CPU folders stay as they were).
+    instructions: the sentence each subtask is told: "calvin" (the default: CALVIN's validation sentence
+        of the task, ``new_playtable_validation.yaml``, as CALVIN's evaluation gives it) or "desk"
+        (el3dd's held-out desk sentence, what evaluations gave before the option). Pinned: a folder
+        from before the option was evaluated with "desk" and resumes only with it.
     shard: (i, n): this process evaluates chains i, i+n, i+2n, ...
     record: chain indices whose every step is recorded for ``el3dd visualize``.
     """
@@ -62,6 +66,7 @@ class EvalConfig:
     plan_pace: float | None = None
     sampler: str | None = None
     device: str = "cpu"
+    instructions: str = "calvin"
     shard: tuple[int, int] = (0, 1)
     record: tuple[int, ...] = ()
 
@@ -91,6 +96,9 @@ class EvalConfig:
         from el3dd_core.devices import check_device_name
 
         check_device_name(self.device)
+        from el3dd_core.tasks.instructions import check_instruction_set
+
+        check_instruction_set(self.instructions)
         i, n = self.shard
         if not (n >= 1 and 0 <= i < n):
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
@@ -159,13 +167,13 @@ def _init_worker(cfg: EvalConfig, threads: int) -> None:
 
     from el3dd_core.evaluation.agents import make_agent
     from el3dd_core.evaluation.envs import make_env
-    from el3dd_core.tasks.instructions import EVAL_INSTRUCTIONS
+    from el3dd_core.tasks.instructions import evaluation_sentences
 
     torch.set_num_threads(threads)
     env = make_env(cfg.env, cfg.calvin_config)
     _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference,
                                                                    cfg.candidates, cfg.plan_pace, cfg.sampler, cfg.device),
-                   instructions=dict(EVAL_INSTRUCTIONS))
+                   instructions=evaluation_sentences(cfg.instructions))
 
 
 def _run_one(index: int, state: dict, chain: tuple, record_path: str | None) -> dict:
@@ -176,7 +184,7 @@ def _run_one(index: int, state: dict, chain: tuple, record_path: str | None) -> 
     result = run_chain(w["env"], w["agent"], index, state, chain, w["instructions"], w["cfg"].step_budget,
                        w["cfg"].seed, recorder)
     if recorder is not None and recorder.frames:
-        recorder.write(Path(record_path), result, w["instructions"])
+        recorder.write(Path(record_path), result, w["instructions"], w["cfg"].instructions)
     return result
 
 
@@ -189,9 +197,9 @@ def check_agent(cfg: EvalConfig) -> None:
     if cfg.policy == "expert" and cfg.env != "desk":
         ExpertAgent(object())  # raises the explanatory error
     if cfg.env == "calvin":
-        from el3dd_core.evaluation.calvin_adapter import require_calvin_env
+        from el3dd_core.evaluation.calvin_adapter import check_calvin
 
-        require_calvin_env()
+        check_calvin(cfg.calvin_config)
     if cfg.policy not in REFERENCE_AGENTS:
         from el3dd_core.devices import resolve_device
         from el3dd_core.evaluation.agents import PolicyAgent
@@ -233,7 +241,7 @@ def evaluate(cfg: EvalConfig, out: str | Path, workers: int = 1,
     write_context(out, context)
 
     def keep(result: dict) -> None:
-        log.append({**result, "numerics": context["id"]})
+        log.append({**result, "numerics": context["id"], "instructions": cfg.instructions})
 
     def record_path(k: int) -> str | None:
         return str(record_dir / f"chain_{k:04d}.h5") if k in cfg.record else None

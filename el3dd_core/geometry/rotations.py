@@ -78,6 +78,21 @@ def sixd_to_matrix(sixd):
     return torch.stack([x, y, z], dim=-1)
 
 
+def intrinsic_xyz_to_matrix(euler: np.ndarray) -> np.ndarray:
+    """``R = Rx(a) @ Ry(b) @ Rz(c)``: pytorch3d's ``euler_angles_to_matrix(.., "XYZ")``, scipy's
+    uppercase "XYZ". 3D Diffuser Actor turns CALVIN's Euler angles (and their differences) into
+    rotations this way, not pybullet's way (``euler_to_matrix``); its checkpoints' 6D rotations live
+    in this frame (nickgkan/3d_diffuser_actor, ``utils/utils_with_calvin.py:convert_rotation``)."""
+    e = np.asarray(euler, dtype=np.float64)
+    return Rotation.from_euler("XYZ", e.reshape(-1, 3)).as_matrix().reshape(e.shape[:-1] + (3, 3))
+
+
+def matrix_to_intrinsic_xyz(matrix: np.ndarray) -> np.ndarray:
+    """The inverse of ``intrinsic_xyz_to_matrix`` (the middle angle in [-pi/2, pi/2])."""
+    m = np.asarray(matrix, dtype=np.float64)
+    return Rotation.from_matrix(m.reshape(-1, 3, 3)).as_euler("XYZ").reshape(m.shape[:-2] + (3,))
+
+
 def euler_to_6d(euler: np.ndarray) -> np.ndarray:
     return matrix_to_6d(euler_to_matrix(euler))
 

@@ -2,11 +2,17 @@
 
 Keyposes (3DDA's heuristic for CALVIN): local maxima of the end-effector acceleration that lie in
 the top 20 %, at least 5 frames apart; every gripper open/close change and the frame before it;
-and the last frame. ``start="gap"`` also keeps the acceleration peaks at least 5 frames from the
-segment's first frame; ``start="3dda"`` (the default) is 3DDA's rule, which does not. The
-trajectory from a frame to the next keypose is resampled (cubic spline for xyz, slerp for
-rotation, step for the gripper) to ``num_poses`` points, the first of which (the current pose)
-is dropped.
+and the last frame. Two rules pick the acceleration peaks (``keypose_rule``, ``KEYPOSE_RULES``):
+"3dda" is 3D Diffuser Actor's ``keypoint_discovery`` exactly (nickgkan/3d_diffuser_actor,
+``utils/utils_with_calvin.py``: in time order, each peak at least 5 frames after the last one kept),
+"largest-peaks" is el3dd's earlier reading of it (largest first, each at least 5 frames from every
+one kept). ``start="gap"`` also keeps the acceleration peaks at least 5 frames from the segment's
+first frame; ``start="3dda"`` (the default) does not, as 3DDA does not.
+
+The trajectory from a frame to the next keypose is resampled to ``num_poses`` points, the first of
+which (the current pose) is dropped: a cubic spline for xyz, and for rotation and gripper the
+choices of ``ROTATION_INTERPOLATIONS`` ("slerp", or 3DDA's "euler-spline") and
+``GRIPPER_INTERPOLATIONS`` ("step", or 3DDA's "linear").
 """
 
 from __future__ import annotations
@@ -20,6 +26,9 @@ from el3dd_core.geometry.rotations import (euler_to_6d, euler_to_matrix, matrix_
 
 
 KEYPOSE_STARTS = ("3dda", "gap")
+KEYPOSE_RULES = ("largest-peaks", "3dda")
+GRIPPER_INTERPOLATIONS = ("step", "linear")
+ROTATION_INTERPOLATIONS = ("slerp", "euler-spline")
 
 
 FINGER_WIDTH_MAX = 0.08  # the Franka hand's full opening (m): robot_obs[6] is in [0, 0.08]
@@ -36,27 +45,54 @@ def gripper_state(robot_obs: np.ndarray) -> np.ndarray:
 
 
 def keyposes(tcp_pos: np.ndarray, gripper_open: np.ndarray, top_fraction: float = 0.2, min_gap: int = 5,
-             start: str = "3dda") -> np.ndarray:
+             start: str = "3dda", rule: str = "largest-peaks") -> np.ndarray:
     """Sorted keypose frame indices of one segment (T frames). Never includes frame 0 unless T == 1.
 
-    ``start``: "gap" counts frame 0 as a chosen keypose for the ``min_gap`` rule, "3dda" does not.
-    Why the option: a segment that starts from rest (every desk segment: a subtask begins where the
-    last one settled) has its largest acceleration where the arm sets off, one or two frames in.
-    Under 3DDA's rule that frame is the first keypose, so the sample observed at frame 0 (the state
-    a policy is queried in at the start of every subtask) is trained to move to the commanded pose
-    one or two steps on. On the 200-episode desk set, 307 of 862 segments had their first keypose
-    at frame 1 and 208 at frame 2. "gap" made desk policies' first plans as long as the expert's
-    first move, but not their closed loop better (docs/desk-quality-log.md, session 12),
-    so 3DDA's rule stays the default. Gripper changes are keyposes at any frame: they are events.
+    ``rule`` picks the acceleration keyposes (``KEYPOSE_RULES``); both then add every gripper change
+    (the first frame of the new state), the frame before it (unless that is frame 0) and the last frame.
+
+    "3dda": 3D Diffuser Actor's ``keypoint_discovery`` (nickgkan/3d_diffuser_actor,
+    ``utils/utils_with_calvin.py``, with ``get_eef_velocity_from_trajectories``), computed the same
+    way. The acceleration of frame t is ``|v[t+1] - v[t]|`` with ``v[t] = p[t] - p[t-1]``, ``v[0] = 0``
+    and the last velocity repeated, so frame 0 gets ``|p[1] - p[0]|`` and the last frame 0. Peaks are
+    the frames strictly above both neighbours (``argrelextrema(A, np.greater)``: never the first or
+    last frame) at or above ``sort(A)[::-1][int(T * top_fraction)]`` (the threshold is taken over all
+    T values, ends included). They are then walked in time order: the first is kept, and each later
+    one if it is at least ``min_gap`` frames after the last one kept. (3DDA fails on a segment with
+    no such peak; here it just has no acceleration keypose.)
+
+    "largest-peaks": el3dd's earlier reading of that rule, kept because the desk recipe and its
+    measurements were made with it. The acceleration is ``|p[t+1] - 2 p[t] + p[t-1]|`` with 0 at
+    both ends; peaks are above the previous frame and at least the next; the threshold is the
+    ``1 - top_fraction`` quantile (interpolated) of the interior frames; the peaks are taken largest
+    first, each kept if it is at least ``min_gap`` frames from *every* peak kept so far (before or
+    after it). The two rules differ when peaks closer than ``min_gap`` cluster: 3DDA keeps the
+    earliest of a run and measures the gap from the last one kept (so a chain of peaks 3 frames
+    apart keeps every other one), el3dd keeps the largest of each cluster.
+
+    ``start``: "gap" counts frame 0 as a chosen keypose for the ``min_gap`` rule, "3dda" does not
+    (as 3DDA does not, under either rule). Why the option: a segment that starts from rest (every
+    desk segment: a subtask begins where the last one settled) has its largest acceleration where
+    the arm sets off, one or two frames in. Without the gap that frame is the first keypose, so
+    the sample observed at frame 0 (the state a policy is queried in at the start of every subtask)
+    is trained to move to the commanded pose one or two steps on. On the 200-episode desk set, 307
+    of 862 segments had their first keypose at frame 1 and 208 at frame 2 ("largest-peaks").
+    "gap" made desk policies' first plans as long as the expert's first move, but not their closed
+    loop better (docs/desk-quality-log.md), so "3dda" stays the default. Gripper changes are
+    keyposes at any frame: they are events.
     """
     if start not in KEYPOSE_STARTS:
         raise ValueError(f"keypose start must be one of {', '.join(KEYPOSE_STARTS)}, got {start!r}")
+    if rule not in KEYPOSE_RULES:
+        raise ValueError(f"keypose rule must be one of {', '.join(KEYPOSE_RULES)}, got {rule!r}")
     pos = np.asarray(tcp_pos, dtype=np.float64)
     n = len(pos)
     if n < 2:
         return np.array([n - 1], dtype=np.int64)
     out: set[int] = {n - 1}
-    if n >= 3:
+    if rule == "3dda":
+        out.update(_peaks_in_time_order(pos, top_fraction, min_gap, start))
+    elif n >= 3:
         acc = np.zeros(n)
         acc[1:-1] = np.linalg.norm(pos[2:] - 2 * pos[1:-1] + pos[:-2], axis=-1)
         threshold = np.quantile(acc[1:-1], 1.0 - top_fraction)
@@ -75,22 +111,69 @@ def keyposes(tcp_pos: np.ndarray, gripper_open: np.ndarray, top_fraction: float 
     return np.array(sorted(out), dtype=np.int64)
 
 
+def _peaks_in_time_order(pos: np.ndarray, top_fraction: float, min_gap: int, start: str) -> list[int]:
+    """The acceleration keyposes of ``keyposes(rule="3dda")`` (see there), for T >= 2 frames."""
+    n = len(pos)
+    vel = np.zeros((n + 1, pos.shape[1]))
+    vel[1:n] = pos[1:] - pos[:-1]  # differences of differences, in 3DDA's order of operations
+    vel[n] = vel[n - 1]
+    acc = np.linalg.norm(vel[1:] - vel[:-1], axis=-1)
+    threshold = np.sort(acc)[::-1][min(int(n * top_fraction), n - 1)]
+    last = 0 if start == "gap" else None
+    chosen: list[int] = []
+    for t in range(1, n - 1):
+        if acc[t] > acc[t - 1] and acc[t] > acc[t + 1] and acc[t] >= threshold and (last is None or t - last >= min_gap):
+            chosen.append(t)
+            last = t
+    return chosen
+
+
 def resample(tcp_pos: np.ndarray, tcp_euler: np.ndarray, gripper_open: np.ndarray, start: int, end: int,
-             num_poses: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             num_poses: int = 20, gripper: str = "step", rotation: str = "slerp") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poses from frame ``start`` to ``end`` (inclusive) resampled to ``num_poses``, first dropped.
 
-    Returns absolute (xyz (P, 3), rotation matrices (P, 3, 3), open (P,)) with P = num_poses - 1.
+    The ``num_poses`` points are evenly spaced in time from ``start`` to ``end``; the first is the
+    current pose and is dropped (as 3DDA's ``main_trajectory.py`` drops ``trajectory[:, 1:]``; its
+    CALVIN script resamples to ``interpolation_length`` 20). xyz: a cubic spline through the frames
+    (scipy's ``CubicSpline``, not-a-knot; a line for two frames), as 3DDA's ``TrajectoryInterpolator``
+    (nickgkan/3d_diffuser_actor, ``datasets/utils.py``).
+
+    ``rotation`` (``ROTATION_INTERPOLATIONS``): "slerp" (el3dd's choice: the shortest rotation between
+    neighbouring frames, at constant speed) or "euler-spline" (3DDA: the same cubic spline as xyz,
+    through each Euler angle separately, on the angles as recorded: nothing is unwrapped, so a
+    segment whose angle crosses +-pi, as CALVIN's roll does with the gripper pointing down, is
+    splined through the 2 pi jump, the long way round: on desk data about a fifth of the intervals
+    have a point more than 10 degrees from slerp's). Both pass through every frame's rotation.
+    The rotations are returned as matrices; ``relative_targets``' wrapped Euler differences of them
+    equal 3DDA's (``to_relative_action`` on the splined angles) while the pitch stays within +-pi/2.
+
+    ``gripper`` (``GRIPPER_INTERPOLATIONS``): "step" (el3dd's choice: each point takes the state of
+    the first frame at or after it, so the targets stay 0/1 and the change lands on the frame it was
+    recorded at) or "linear" (3DDA: ``interp1d`` of the 0/1 states, so a point between a change's
+    two frames has a fractional target, which 3DDA trains with binary cross-entropy on logits).
+
+    Returns absolute (xyz (P, 3), rotation matrices (P, 3, 3), open (P,) float32) with P = num_poses - 1.
     """
     if not 0 <= start < end < len(tcp_pos):
         raise ValueError(f"bad trajectory range {start}..{end} for {len(tcp_pos)} frames")
+    if gripper not in GRIPPER_INTERPOLATIONS:
+        raise ValueError(f"gripper interpolation must be one of {', '.join(GRIPPER_INTERPOLATIONS)}, got {gripper!r}")
+    if rotation not in ROTATION_INTERPOLATIONS:
+        raise ValueError(f"rotation interpolation must be one of {', '.join(ROTATION_INTERPOLATIONS)}, got {rotation!r}")
     t = np.arange(start, end + 1, dtype=np.float64)
     query = np.linspace(start, end, num_poses)[1:]
     pos = np.asarray(tcp_pos[start : end + 1], dtype=np.float64)
     xyz = CubicSpline(t, pos, axis=0)(query) if len(t) >= 3 else pos[0] + (pos[-1] - pos[0]) * ((query - start) / (end - start))[:, None]
-    rots = Rotation.from_euler("xyz", np.asarray(tcp_euler[start : end + 1], dtype=np.float64))
-    mats = Slerp(t, rots)(query).as_matrix()
+    euler = np.asarray(tcp_euler[start : end + 1], dtype=np.float64)
+    if rotation == "slerp":
+        mats = Slerp(t, Rotation.from_euler("xyz", euler))(query).as_matrix()
+    else:
+        mats = Rotation.from_euler("xyz", CubicSpline(t, euler, axis=0)(query)).as_matrix()
     g = np.asarray(gripper_open[start : end + 1]).astype(np.float32)
-    opens = g[np.clip(np.ceil(query - start - 1e-9).astype(int), 0, len(g) - 1)]
+    if gripper == "step":
+        opens = g[np.clip(np.ceil(query - start - 1e-9).astype(int), 0, len(g) - 1)]
+    else:
+        opens = np.interp(query, t, g).astype(np.float32)
     return xyz, mats, opens
 
 
@@ -148,7 +231,8 @@ TARGET_SOURCES = ("actions", "states")
 
 
 def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int = 20, actions: np.ndarray | None = None,
-                   source: str = "states", rotation_target: str = "relative") -> dict[str, np.ndarray]:
+                   source: str = "states", rotation_target: str = "relative", gripper_interpolation: str = "step",
+                   rotation_interpolation: str = "slerp") -> dict[str, np.ndarray]:
     """The training target of the sample observed at ``start``: the resampled trajectory to ``end``.
 
     ``source`` is what is resampled: ``"states"`` (3DDA: the observed TCP poses of ``robot_obs`` and
@@ -161,7 +245,9 @@ def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int =
     ``trajectory`` (P, 9) = xyz relative to the gripper's *observed* pose at ``start`` + 6D
     rotation, relative (``relative_targets``), the world's (``rotation_target="world"``) or the world's
     roll and pitch with a relative yaw ("yaw-relative", ``rotations_from_relative``);
-    ``open`` (P,) gripper open 1 / closed 0; ``abs_xyz`` (P, 3).
+    ``open`` (P,) gripper open 1 / closed 0 (fractional between a change's two frames with
+    ``gripper_interpolation="linear"``); ``abs_xyz`` (P, 3). ``gripper_interpolation`` and
+    ``rotation_interpolation``: how ``resample`` fills the points between frames (see there).
     """
     from el3dd_core.geometry.rotations import matrix_to_euler
 
@@ -171,9 +257,11 @@ def sample_targets(robot_obs: np.ndarray, start: int, end: int, num_poses: int =
     if source == "actions":
         if actions is None:
             raise ValueError("action targets need the segment's actions")
-        xyz, mats, opens = resample(actions[:, :3], actions[:, 3:6], actions[:, 6] > 0, start, end, num_poses)
+        xyz, mats, opens = resample(actions[:, :3], actions[:, 3:6], actions[:, 6] > 0, start, end, num_poses,
+                                    gripper_interpolation, rotation_interpolation)
     else:
-        xyz, mats, opens = resample(pos, eul, robot_obs[:, 14] > 0, start, end, num_poses)
+        xyz, mats, opens = resample(pos, eul, robot_obs[:, 14] > 0, start, end, num_poses,
+                                    gripper_interpolation, rotation_interpolation)
     if rotation_target not in ROTATION_TARGETS:
         raise ValueError(f"rotation target must be one of {', '.join(ROTATION_TARGETS)}, got {rotation_target!r}")
     world_euler = matrix_to_euler(mats)

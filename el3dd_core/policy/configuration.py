@@ -24,6 +24,7 @@ FPS_UPDATES = ("per-step", "per-observation")
 PROPRIOS = ("position", "pose", "pose-width")
 PATCH_INPUTS = ("rgb", "rgb-xyz")
 LAYOUTS = ("3dda", "compact")
+EULER_CONVENTIONS = ("extrinsic-xyz", "intrinsic-xyz")
 
 
 @dataclass
@@ -119,6 +120,14 @@ class PolicyConfig:
         The ``desk-cpu`` preset uses "per-observation": with 8 noise draws, two desk hours of two
         training seeds solved 45 % and 44 % of CALVIN's 100 first subtasks against 34 % for
         "per-step" with 4 (docs/desk-quality-log.md, sessions 24 and 26); ``3dda-calvin`` keeps 3DDA's.
+    euler_convention: how a relative rotation target (a wrapped difference of CALVIN's Euler
+        angles) becomes a rotation, for training targets and for reading plans back:
+        "extrinsic-xyz" (pybullet's and CALVIN's own ``R = Rz Ry Rx``, as el3dd's geometry uses
+        everywhere) or "intrinsic-xyz" (``R = Rx Ry Rz``: pytorch3d's "XYZ", which 3DDA applies to
+        CALVIN's angles; a 3DDA checkpoint's rotations live in this frame). The two agree for small
+        differences and part for large ones. Only ``rotation_target`` "relative" turns Euler
+        differences into rotations; the other targets are physical orientations, read the same way
+        under either convention. Configs saved before the field existed load as "extrinsic-xyz".
     layout: the denoiser's and scene encoder's block structure. "3dda" is 3D Diffuser Actor's, exactly
         (``policy/dda_denoiser.py``; proven against 3DDA's own outputs by ``tests/test_3dda_parity.py``):
         language cross-attention before self-attention, AdaLN on attention queries only, feed-forward
@@ -176,6 +185,7 @@ class PolicyConfig:
     rotation_target: str = "relative"
     layout: str = "3dda"
     history: int = 1
+    euler_convention: str = "intrinsic-xyz"
 
     def __post_init__(self):
         if isinstance(self.position_scheduler, dict):
@@ -236,6 +246,9 @@ class PolicyConfig:
                              f"the policy's rotation_target is {self.rotation_target!r}; train the VAE with the same one")
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {', '.join(map(repr, LAYOUTS))}, got {self.layout!r}")
+        if self.euler_convention not in EULER_CONVENTIONS:
+            raise ValueError(f"euler_convention must be one of {', '.join(map(repr, EULER_CONVENTIONS))}, "
+                             f"got {self.euler_convention!r}")
         if self.history < 1:
             raise ValueError(f"history must be >= 1, got {self.history}")
         if self.layout == "3dda":
@@ -267,6 +280,8 @@ class PolicyConfig:
             raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
         if "layout" not in d:  # saved before the field existed: the compact blocks were all there was
             d = {**d, "layout": "compact"}
+        if "euler_convention" not in d:  # saved before the field existed: pybullet's, the only one then
+            d = {**d, "euler_convention": "extrinsic-xyz"}
         if d.get("diffusion") == "latent" and "latent_scheduler" not in d:  # saved before the field existed
             pos = d.get("position_scheduler") or asdict(cls().position_scheduler)
             pos = pos if isinstance(pos, dict) else asdict(pos)
@@ -280,12 +295,12 @@ class PolicyConfig:
 
 
 PRESETS = {
-    "3dda-calvin": lambda: PolicyConfig(),
+    "3dda-calvin": lambda: PolicyConfig(history=3),  # 3DDA's CALVIN script: num_history 3
     "desk-cpu": lambda: PolicyConfig(
         embedding_dim=96, num_heads=4, backbone="patch", cnn_width=32, image_size=96, text_dim=384, text_tokens=1,
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
         num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0, layout="compact",
-        position_bounds=DESK_REL_BOUNDS,
+        position_bounds=DESK_REL_BOUNDS, euler_convention="extrinsic-xyz",
         fps_update="per-observation",  # the desk's best hour over two training seeds (sessions 24, 26)
         # the level hand: better than "relative" at three of four training seeds and on their mean (sessions 43-47)
         rotation_target="yaw-relative",

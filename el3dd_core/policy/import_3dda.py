@@ -48,17 +48,37 @@ RENAMES = (
     (r"prediction_head\.", "denoiser."),
 )
 
-# 3DDA's CALVIN processor: what turns an observation and a sentence into its model's inputs.
-DDA_CALVIN_PROCESSOR = {
-    "cameras": ["static", "gripper"],
-    "image_resize": 200,  # the static 200 x 200 and the gripper's 84 x 84, bilinearly, to 200 x 200
-    "image_crop": [20, 180],  # rows and columns 20:180 -> 160 x 160
-    "text_encoder": "clip-text:openai/clip-vit-base-patch32",  # CLIPTextModel's last_hidden_state
-    "text_tokens": 16,  # padded to 16 tokens, no mask
-    "text_suffix": ".",  # the sentence with "." appended
-    "euler_convention": "XYZ",  # pytorch3d's euler_angles_to_matrix(.., "XYZ") = Rx Ry Rz (see below)
-    "quaternion_format": "wxyz",
-}
+def dda_calvin_processor(text_weights: str | None = "openai", action_bounds: dict | None = None) -> dict:
+    """3DDA's CALVIN processor: what turns an observation and a sentence into its model's inputs.
+
+    Both cameras at 200 x 200 (the gripper's 84 x 84 bilinearly upsized), cropped to rows and columns
+    20:180; the sentence with "." appended through CLIP's ViT-B/32 text tower (the weights of
+    transformers' ``openai/clip-vit-base-patch32``), per-token ``last_hidden_state``, padded with the
+    end-of-text token to 16 tokens, all attended to (``ClipTextEncoder(tokens="3dda")``)."""
+    proc = {"cameras": ["static", "gripper"], "resize": 200, "crop": [20, 180],
+            "text_encoder": {"kind": "clip", "model": "ViT-B-32", "weights": text_weights, "tokens": "3dda"}}
+    if action_bounds is not None:
+        proc["action_bounds"] = action_bounds
+    return proc
+
+
+def read_action_bounds(path: str | Path) -> dict:
+    """xyz clipping bounds from a CALVIN ``statistics.yaml`` (``act_min_bound`` / ``act_max_bound``),
+    as 3DDA's evaluation reads them (``--calvin_gripper_loc_bounds``)."""
+    import yaml
+
+    path = Path(path)
+    try:
+        stats = yaml.safe_load(path.read_text())
+        lo, hi = [float(v) for v in stats["act_min_bound"][:3]], [float(v) for v in stats["act_max_bound"][:3]]
+    except FileNotFoundError:
+        raise ImportError3DDA(f"{path}: no such file") from None
+    except (yaml.YAMLError, KeyError, TypeError, ValueError, IndexError) as e:
+        raise ImportError3DDA(f"{path}: not a CALVIN statistics.yaml with act_min_bound/act_max_bound "
+                              f"({type(e).__name__})") from None
+    if len(lo) != 3 or len(hi) != 3 or any(a > b for a, b in zip(lo, hi)):
+        raise ImportError3DDA(f"{path}: act_min_bound/act_max_bound do not give 3 increasing xyz bounds")
+    return {"min": lo, "max": hi}
 
 
 class ImportError3DDA(ValueError):
@@ -99,12 +119,13 @@ def config_from_state(state: dict[str, torch.Tensor], path: str | Path = "checkp
             raise ImportError3DDA(f"{path}: not a 3DDA DiffuserActor state dict (no {k})")
     history, dim = state["encoder.curr_gripper_embed.weight"].shape
     rot = state["prediction_head.rotation_predictor.2.weight"].shape[0]
-    if rot != 6:
+    if rot != 6:  # quaternion heads (rotation_parametrization "quat") are not 3DDA's CALVIN model
         raise ImportError3DDA(f"{path}: rotation head of size {rot}; el3dd runs 3DDA's 6D rotations only")
     text_dim = state["encoder.instruction_encoder.weight"].shape[1]
     cfg = preset("3dda-calvin")
+    # 3DDA pads its sentences to 16 tokens and never cuts a longer one: no limit here either.
     return PolicyConfig.from_dict({**cfg.to_dict(), "embedding_dim": int(dim), "history": int(history),
-                                   "text_dim": int(text_dim)})
+                                   "text_dim": int(text_dim), "text_tokens": 77})
 
 
 def load_3dda_state(model: torch.nn.Module, state: dict[str, torch.Tensor], path: str | Path = "checkpoint") -> None:
@@ -134,18 +155,35 @@ def load_3dda_state(model: torch.nn.Module, state: dict[str, torch.Tensor], path
     model.load_state_dict(mapped, strict=True)
 
 
-def import_3dda(ckpt: str | Path, out: str | Path) -> Path:
-    """Write the el3dd policy folder of a 3DDA checkpoint; returns its path."""
+def import_3dda(ckpt: str | Path, out: str | Path, text_weights: str | None = "openai",
+                statistics: str | Path | None = None) -> dict:
+    """Write the el3dd policy folder of a 3DDA checkpoint (``out`` must not exist); returns a summary.
+
+    ``text_weights``: the CLIP text tower's weights for the processor ("openai", a local open_clip
+    checkpoint, or None for random ones). ``statistics``: a CALVIN ``statistics.yaml`` whose action
+    bounds clip the planned positions at evaluation, as 3DDA's evaluation does."""
     from el3dd_core.io import atomic_path
     from el3dd_core.policy.modeling import DiffuserActor
 
+    out = Path(out)
+    if out.exists():
+        raise ImportError3DDA(f"{out}: already exists; choose a new folder for the imported policy")
+    bounds = read_action_bounds(statistics) if statistics is not None else None
     state = read_checkpoint(ckpt)
     cfg = config_from_state(state, ckpt)
     model = DiffuserActor(cfg, load_backbone_weights=False)
     load_3dda_state(model, state, ckpt)
-    out = Path(out)
-    model.save_pretrained(out)
-    processor = {**DDA_CALVIN_PROCESSOR, "source": "3dda", "checkpoint": Path(ckpt).name}
-    with atomic_path(out / "processor_3dda.json") as tmp:
-        tmp.write_text(json.dumps(processor, indent=2) + "\n")
-    return out
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    model.save_pretrained(tmp)
+    with atomic_path(tmp / "processor.json") as f:
+        f.write_text(json.dumps(dda_calvin_processor(text_weights, bounds), indent=2) + "\n")
+    info = {"source": "3dda", "checkpoint": str(ckpt), "history": cfg.history, "embedding_dim": cfg.embedding_dim,
+            "keys": len(state), "ignored": sorted(k for k in state if el3dd_key(k) is None)}
+    with atomic_path(tmp / "import.json") as f:
+        f.write_text(json.dumps(info, indent=2) + "\n")
+    tmp.rename(out)
+    return info

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from el3dd_core.data.dataset import lift_depth
 from el3dd_core.devices import resolve_device, to_device
 from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_quat
+from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_intrinsic_xyz, matrix_to_quat, sixd_to_matrix
 from el3dd_core.geometry.trajectory import gripper_state, plan_euler
 from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
 from el3dd_core.sim import cameras as C
@@ -107,11 +107,26 @@ class Policy:
             pcds.append(pts[0, :, crop[0] : crop[1], crop[0] : crop[1]])
         return torch.stack(rgbs)[None], torch.stack(pcds)[None]
 
+    def _plan_euler(self, rot_6d: np.ndarray, current_euler: np.ndarray) -> np.ndarray:
+        """The plan's absolute Euler angles. A relative plan under 3DDA's convention (``euler_convention``
+        "intrinsic-xyz") is read back as 3DDA's evaluation reads it: the difference's angles under
+        Rx Ry Rz, added to the current angles (nickgkan/3d_diffuser_actor, ``relative_to_absolute``)."""
+        cfg = self.model.cfg
+        if cfg.rotation_target == "relative" and cfg.euler_convention == "intrinsic-xyz":
+            return current_euler[None] + matrix_to_intrinsic_xyz(sixd_to_matrix(rot_6d))
+        return plan_euler(rot_6d, current_euler, cfg.rotation_target)
+
     @torch.inference_mode()
     def predict(self, observation: dict, instruction: str, generator: torch.Generator | None = None,
                 steps: int | None = None, trace: dict | None = None, candidates: int = 1,
-                sampler: str | None = None) -> dict[str, np.ndarray]:
+                sampler: str | None = None, history: list | None = None) -> dict[str, np.ndarray]:
         """-> xyz (P, 3), euler (P, 3), quat_xyzw (P, 4), gripper (P,) in {-1, 1}: absolute poses.
+
+        ``history``: the ``robot_obs`` of earlier plans of this subtask, oldest first, for a policy that
+        reads past poses (``history`` > 1 in its config). As 3DDA's evaluation does, a subtask starts
+        with the current pose repeated, and each plan shifts in the pose it was made from.
+        With ``action_bounds`` in the processor (a CALVIN ``statistics.yaml``'s ``act_min_bound`` and
+        ``act_max_bound``), planned positions are clipped to them, as 3DDA's evaluation clips.
 
         ``candidates``: sample that many plans and return their medoid (``DiffuserActor.sample``).
         ``sampler``: None (the policy's own scheduler), "ddpm", "ddim" or "ddim-zero" (``DiffuserActor.sample``).
@@ -120,9 +135,13 @@ class Policy:
         step, noise first) and ``fps_xyz`` (world positions of the scene tokens FPS kept)."""
         robot_obs = np.asarray(observation["robot_obs"], dtype=np.float64)
         rgb, pcd = self._camera_inputs(observation)
-        grip = gripper_state(robot_obs)
+        h = self.model.cfg.history
+        past = [np.asarray(r, dtype=np.float64) for r in (history or [])][-(h - 1):] if h > 1 else []
+        states = past + [robot_obs]
+        states = [states[0]] * (h - len(states)) + states  # the oldest pose repeated until there are h
+        grip = np.stack([gripper_state(r) for r in states])
         text, mask, sbert = self._text(instruction)
-        pcd, rgb, curr, text, mask, sbert = to_device((pcd, rgb, torch.from_numpy(grip)[None, None], text, mask, sbert),
+        pcd, rgb, curr, text, mask, sbert = to_device((pcd, rgb, torch.from_numpy(grip)[None], text, mask, sbert),
                                                       self.model.device)
         inputs = self.model.prepare_inputs(pcd, curr, text, mask, rgb, sbert=sbert)
         raw = {} if trace is not None else None
@@ -133,6 +152,8 @@ class Policy:
             trace["denoising"] = [(xyz[0].double().numpy() + robot_obs[:3], p[0].numpy()) for xyz, p in raw["steps"]]
             trace["fps_xyz"] = raw["fps_xyz"][0].double().numpy() + robot_obs[:3]
         xyz = out["xyz"][0].double().numpy() + robot_obs[:3]
-        euler = plan_euler(out["rotation_6d"][0].double().numpy(), robot_obs[3:6], self.model.cfg.rotation_target)
+        if "action_bounds" in self.processor:
+            xyz = np.clip(xyz, self.processor["action_bounds"]["min"], self.processor["action_bounds"]["max"])
+        euler = self._plan_euler(out["rotation_6d"][0].double().numpy(), robot_obs[3:6])
         return {"xyz": xyz, "euler": euler, "quat_xyzw": matrix_to_quat(euler_to_matrix(euler)),
                 "gripper": np.where(out["open"][0].numpy() > 0.5, 1.0, -1.0)}

@@ -1,12 +1,28 @@
-"""Instruction sentences for the 34 tasks: training paraphrases and one held-out sentence each.
+"""Instruction sentences for the 34 tasks, in two sets.
 
-The held-out sentence is what evaluation gives the policy; ``collect`` never writes it into a
-dataset, so an evaluated policy always hears an instruction it was not trained on.
+``calvin`` (the default of ``evaluate`` and ``collect``): CALVIN's own annotations, shipped as package data
+from mees/calvin (MIT; ``calvin_annotations/`` holds its LICENSE): ``new_playtable.yaml``, 389 training
+sentences (7 to 20 per task), and ``new_playtable_validation.yaml``, the one sentence per task that CALVIN's
+evaluation gives a policy. The two are disjoint.
+
+``desk``: el3dd's own set, ten training paraphrases and one held-out sentence per task
+(``TRAIN_INSTRUCTIONS``, ``EVAL_INSTRUCTIONS``). ``collect --instructions desk`` never writes a held-out
+sentence into a dataset, and no desk paraphrase is one of CALVIN's validation sentences. 22 of the 34
+held-out sentences differ from CALVIN's; one (``push_into_drawer``'s) is a CALVIN training sentence, so
+``--instructions desk`` is a held-out test only for data collected with the desk set.
 """
 
 from __future__ import annotations
 
+from functools import cache
+from importlib import resources
+
 from el3dd_core.tasks.symbolic import TASK_NAMES
+
+INSTRUCTION_SETS = ("calvin", "desk")
+CALVIN_ANNOTATIONS = "calvin_annotations"  # package data beside this module
+CALVIN_TRAINING_FILE = "new_playtable.yaml"
+CALVIN_VALIDATION_FILE = "new_playtable_validation.yaml"
 
 _BLOCK = {"red": "red", "blue": "blue", "pink": "pink"}
 
@@ -77,10 +93,10 @@ _TASKS: dict[str, tuple[list[str], str]] = {
                           "drag the sliding door to the right side", "push the slider rightwards", "move the door of the cabinet to the right",
                           "slide the sliding door rightwards"], "shift the sliding door to the right"),
     "open_drawer": (["open the drawer", "pull the drawer open", "pull out the drawer", "slide the drawer open", "open the desk drawer",
-                    "pull the handle to open the drawer", "drag the drawer out", "open up the drawer", "pull on the drawer to open it",
+                    "tug the drawer open by its handle", "drag the drawer out", "open up the drawer", "pull on the drawer to open it",
                     "draw the drawer out"], "grasp the handle and open the drawer"),
     "close_drawer": (["close the drawer", "push the drawer shut", "push in the drawer", "slide the drawer closed", "close the desk drawer",
-                     "push the handle to close the drawer", "shut the drawer", "push the drawer back in", "close up the drawer",
+                     "shove the drawer closed by its handle", "shut the drawer", "push the drawer back in", "close up the drawer",
                      "slide the drawer shut"], "grasp the handle and close the drawer"),
     "place_in_slider": (["put the block in the cabinet", "place the grasped block on the shelf", "store the block behind the sliding door",
                         "put the block you hold onto the shelf", "place the block inside the cabinet", "drop the block on the cabinet shelf",
@@ -118,3 +134,44 @@ assert set(_TASKS) == set(TASK_NAMES)
 
 TRAIN_INSTRUCTIONS: dict[str, list[str]] = {t: list(_TASKS[t][0]) for t in TASK_NAMES}
 EVAL_INSTRUCTIONS: dict[str, str] = {t: _TASKS[t][1] for t in TASK_NAMES}
+
+
+def check_instruction_set(name: str, flag: str = "--instructions") -> str:
+    if name not in INSTRUCTION_SETS:
+        raise ValueError(f"{flag} must be {' or '.join(INSTRUCTION_SETS)}, got {name!r}")
+    return name
+
+
+def _read_calvin_yaml(name: str) -> dict[str, list[str]]:
+    import yaml
+
+    text = resources.files("el3dd_core.tasks").joinpath(CALVIN_ANNOTATIONS, name).read_text(encoding="utf-8")
+    data = yaml.safe_load(text)
+    if not isinstance(data, dict) or set(data) != set(TASK_NAMES) or not all(
+            isinstance(v, list) and v and all(isinstance(x, str) for x in v) for v in data.values()):
+        raise ValueError(f"el3dd_core/tasks/{CALVIN_ANNOTATIONS}/{name}: not CALVIN's sentences for its 34 tasks")
+    return {t: list(data[t]) for t in TASK_NAMES}
+
+
+@cache
+def _calvin() -> tuple[dict[str, list[str]], dict[str, str]]:
+    train = _read_calvin_yaml(CALVIN_TRAINING_FILE)
+    val = _read_calvin_yaml(CALVIN_VALIDATION_FILE)
+    return train, {t: v[0] for t, v in val.items()}  # CALVIN's evaluation takes the first (and only) one
+
+
+def training_sentences(instruction_set: str = "calvin") -> dict[str, list[str]]:
+    """Task -> the sentences ``collect`` annotates with under ``instruction_set``."""
+    check_instruction_set(instruction_set)
+    src = _calvin()[0] if instruction_set == "calvin" else TRAIN_INSTRUCTIONS
+    return {t: list(v) for t, v in src.items()}
+
+
+def evaluation_sentences(instruction_set: str = "calvin") -> dict[str, str]:
+    """Task -> the one sentence ``evaluate`` gives each subtask under ``instruction_set``: CALVIN's
+    validation sentence (what CALVIN's evaluation gives), or el3dd's held-out desk sentence."""
+    check_instruction_set(instruction_set)
+    return dict(_calvin()[1] if instruction_set == "calvin" else EVAL_INSTRUCTIONS)
+
+
+INSTRUCTION_SET_NAMES = {"calvin": "CALVIN's validation sentences", "desk": "el3dd's held-out desk sentences"}

@@ -15,14 +15,28 @@ import torch
 from safetensors.torch import load_file, save_file
 
 
-def make_optimizer(params, lr: float, weight_decay: float) -> torch.optim.AdamW:
+DECAY_EXEMPTIONS = ("none", "biases")
+
+
+def make_optimizer(params, lr: float, weight_decay: float, exempt: str = "none") -> torch.optim.AdamW:
     """AdamW with torch's fused kernel: one pass over all parameters instead of a few per tensor.
+
+    ``exempt``: "none" (every parameter decays) or "biases" (3DDA's rule: a parameter whose name
+    contains "bias" gets no weight decay; ``params`` are then (name, tensor) pairs). 3DDA's list also
+    names "LayerNorm.weight", which none of its modules is called, so its norms' scales do decay
+    (nickgkan/3d_diffuser_actor, ``main_trajectory_calvin.py:get_optimizer``).
 
     Why: on a desk-cpu policy (0.95M parameters, one thread) the default update took 13.5 ms of a
     ~110 ms step and the fused one 2.3-4.7 ms (docs/desk-quality-log.md, session 16). The update is
     the same AdamW; its rounding differs from the unfused one's in the last bits, so a run resumed
     from a checkpoint written before (whose saved param groups say ``fused: None``) continues unfused,
     as it started."""
+    if exempt not in DECAY_EXEMPTIONS:
+        raise ValueError(f"weight decay exemption must be one of {', '.join(DECAY_EXEMPTIONS)}, got {exempt!r}")
+    if exempt == "biases":
+        named = list(params)
+        params = [{"params": [p for n, p in named if "bias" not in n]},
+                  {"params": [p for n, p in named if "bias" in n], "weight_decay": 0.0}]
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
 
 
@@ -49,8 +63,7 @@ def save_checkpoint(run: Path, step: int, model: torch.nn.Module, opt: torch.opt
     tmp = ckdir / f".step_{step:08d}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     model.save_pretrained(tmp)
-    names = {i: n for i, (n, _) in enumerate((n, p) for n, p in model.named_parameters() if p.requires_grad)}
-    tensors, meta = _optimizer_tensors(opt, names)
+    tensors, meta = _optimizer_tensors(opt, dict(enumerate(_optimizer_order(opt, model))))
     save_file(tensors, str(tmp / "optimizer.safetensors"))
     if ema is not None:
         save_file({k: v.detach().cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
@@ -86,10 +99,17 @@ def resume_point(run: Path, resume: bool) -> Path | None:
     return ckpt
 
 
+def _optimizer_order(opt: torch.optim.Optimizer, model: torch.nn.Module) -> list[str]:
+    """The names of the optimizer's parameters in its own order (group by group), which its state
+    dict's integer ids follow: with several param groups this is not the model's order."""
+    names = {id(p): n for n, p in model.named_parameters()}
+    return [names[id(p)] for group in opt.param_groups for p in group["params"]]
+
+
 def load_optimizer(opt: torch.optim.Optimizer, model: torch.nn.Module, ckpt: Path) -> None:
     meta = json.loads((ckpt / "trainer_state.json").read_text())["optimizer"]
     tensors = load_file(str(ckpt / "optimizer.safetensors"))
-    trainable = [n for n, p in model.named_parameters() if p.requires_grad]
+    trainable = _optimizer_order(opt, model)
     state = {}
     for i, name in enumerate(trainable):
         st = {k.split("::", 1)[1]: v for k, v in tensors.items() if k.split("::", 1)[0] == name}

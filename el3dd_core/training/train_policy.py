@@ -27,15 +27,26 @@ from el3dd_core.geometry.rotations import rotation_angle_deg, sixd_to_matrix
 from el3dd_core.io import write_json
 from el3dd_core.policy.configuration import PolicyConfig, preset
 from el3dd_core.policy.modeling import DiffuserActor
-from el3dd_core.training.checkpoint import load_optimizer, make_optimizer, resume_point, save_checkpoint
+from el3dd_core.training.checkpoint import DECAY_EXEMPTIONS, load_optimizer, make_optimizer, resume_point, save_checkpoint
 
 
 COMPILE_MODES = ("eager", "compiled")
+# What a preset's training does where the config leaves it open (None). ``3dda-calvin`` follows 3DDA's
+# CALVIN script: rescale augmentation (its image_rescale 0.75-1.25), no weight decay on biases, and
+# planned positions clipped to the data's action bounds at evaluation. ``desk-cpu``: as its hours ran.
+PRESET_TRAINING = {
+    "3dda-calvin": {"augment": "rescale", "weight_decay_exempt": "biases", "clip_actions": True},
+    "desk-cpu": {"augment": "none", "weight_decay_exempt": "none", "clip_actions": False},
+}
 
 
 @dataclass
 class TrainConfig:
     """lr/weight_decay: AdamW's peak learning rate and weight decay.
+    weight_decay_exempt: "none" (every weight decays) or "biases" (3DDA's rule, ``make_optimizer``).
+    augment / weight_decay_exempt / clip_actions: None = the preset's (``PRESET_TRAINING``).
+    clip_actions: the policy's processor gets the training data's action bounds, and its planned
+        positions are clipped to them at evaluation (3DDA's evaluation clips to CALVIN's).
     lr_schedule: "constant" (3DDA's reference) or "cosine": from ``lr`` down to 0 at step ``steps``.
         Both start with a linear warmup over ``warmup_steps``. The rate is a function of the step
         alone, so a resumed run continues on the same curve. With ``max_minutes`` the cosine still
@@ -75,13 +86,16 @@ class TrainConfig:
         on a 2-core CPU (docs/desk-quality-log.md, session 21). The first step compiles: about 4 minutes on a
         2-core CPU with a cold cache, 10-20 s from inductor's on-disk cache; ``max_minutes`` counts it.
         The loss matches eager to float rounding, not bit for bit, so a run resumed in another mode
-        continues on weights within rounding of the uninterrupted run's.
+        continues on weights within rounding of the uninterrupted run's. With dropout (the ``3dda``
+        layout's language layers) compiled code draws other masks than eager: equal in distribution.
     device: "auto", "cpu", "cuda" or "cuda:N" (``el3dd_core.devices``): where the model, the batches and
         the optimizer live. The samples are read and the noise drawn on the CPU either way, so a seed
         draws the same batches and noises on every device; a run may resume on another device.
     """
 
     preset: str = "desk-cpu"
+    weight_decay_exempt: str | None = None
+    clip_actions: bool | None = None
     steps: int = 1000
     batch_size: int = 8
     lr: float = 3e-4
@@ -95,7 +109,7 @@ class TrainConfig:
     val_samples: int = 16
     seed: int = 0
     text_embedding: str | None = None
-    augment: str = "none"
+    augment: str | None = None
     components: tuple[str, ...] = ()
     sbert_embedding: str | None = None
     vae: str | None = None
@@ -110,11 +124,17 @@ class TrainConfig:
     device: str = "auto"
 
     def __post_init__(self):
+        for name, value in PRESET_TRAINING.get(self.preset, PRESET_TRAINING["desk-cpu"]).items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
         check_device_name(self.device)
         if self.compile not in COMPILE_MODES:
             raise ValueError(f"compile must be one of {', '.join(map(repr, COMPILE_MODES))}, got {self.compile!r}")
         if self.noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
+        if self.weight_decay_exempt is not None and self.weight_decay_exempt not in DECAY_EXEMPTIONS:
+            raise ValueError(f"weight_decay_exempt must be one of {', '.join(DECAY_EXEMPTIONS)}, "
+                             f"got {self.weight_decay_exempt!r}")
         if not 0 <= self.instruction_noise <= 2:
             raise ValueError(f"instruction_noise must be in [0, 2] (a fraction of the vector's norm), got {self.instruction_noise}")
         if self.instructions not in INSTRUCTIONS:
@@ -258,7 +278,7 @@ def validate(model: DiffuserActor, ds: EpisodeDataset, text_key: str, n: int, se
     pos_mm = (pred["xyz"] - batch["trajectory"][..., :3]).norm(dim=-1).mean().item() * 1000
     rot = rotation_angle_deg(sixd_to_matrix(pred["rotation_6d"].double()).numpy(),
                              sixd_to_matrix(batch["trajectory"][..., 3:].double()).numpy()).mean()
-    acc = ((pred["open"] > 0.5).float() == batch["trajectory_open"][..., 0]).float().mean().item()
+    acc = ((pred["open"] > 0.5) == (batch["trajectory_open"][..., 0] > 0.5)).float().mean().item()  # targets may be fractional
     return {"val_pos_mm": round(pos_mm, 2), "val_rot_deg": round(float(rot), 2), "val_gripper_acc": round(acc, 4)}
 
 
@@ -338,7 +358,8 @@ def _train(data: Path, run: Path, cfg: TrainConfig, resume: bool, on_step: Calla
     dcfg = DatasetConfig(embeddings=embeddings, augment=cfg.augment, feature_cache=cfg.feature_cache,
                          observations=cfg.observations, memory_cache_gb=cfg.memory_cache_gb,
                          instructions=cfg.instructions, model_image_size=pcfg.image_size,
-                         rotation_target=pcfg.rotation_target)
+                         rotation_target=pcfg.rotation_target, euler_convention=pcfg.euler_convention,
+                         history=pcfg.history)
     from el3dd_core.data.embeddings import read_encoder_spec
 
     # What inference needs to turn an observation + sentence into model inputs as training did.
@@ -347,9 +368,14 @@ def _train(data: Path, run: Path, cfg: TrainConfig, resume: bool, on_step: Calla
                  "camera_shapes": _camera_shapes(data / meta["files"][0], dcfg.cameras)}
     if sbert:
         processor.update(sbert_embedding=sbert, sbert_encoder=read_encoder_spec(data / "embeddings" / f"{sbert}.h5"))
+    stats = meta.get("action_stats", {})
+    if cfg.clip_actions and len(stats.get("min", [])) >= 3:
+        # 3DDA clips planned positions to the bounds of the data's commanded positions at evaluation.
+        processor["action_bounds"] = {"min": stats["min"][:3], "max": stats["max"][:3]}
     train_ds = EpisodeDataset(data, dcfg, files=train_files, seed=cfg.seed)
     val_ds = EpisodeDataset(data, DatasetConfig(embeddings=embeddings, feature_cache=cfg.feature_cache,
-                                                model_image_size=pcfg.image_size, rotation_target=pcfg.rotation_target),
+                                                model_image_size=pcfg.image_size, rotation_target=pcfg.rotation_target,
+                                                euler_convention=pcfg.euler_convention, history=pcfg.history),
                            files=val_files)
     if len(train_ds) == 0:
         raise DataError(f"{data}: no training samples")
@@ -391,8 +417,9 @@ def _train(data: Path, run: Path, cfg: TrainConfig, resume: bool, on_step: Calla
         raise ValueError(f"the feature cache holds features of {dcfg.crop[1] - dcfg.crop[0]} px images, but the policy "
                          f"sees {pcfg.image_size} px: inference would see another token grid; use image_size "
                          f"{dcfg.crop[1] - dcfg.crop[0]} or no cache")
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = make_optimizer(params, cfg.lr, cfg.weight_decay)
+    exempt = cfg.weight_decay_exempt
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    opt = make_optimizer(named if exempt != "none" else [p for _, p in named], cfg.lr, cfg.weight_decay, exempt)
     ema = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad} if cfg.ema_decay else None
     start, history = 0, []
     if ckpt is not None:
@@ -470,6 +497,10 @@ def _train(data: Path, run: Path, cfg: TrainConfig, resume: bool, on_step: Calla
             if cfg.instruction_noise:
                 add_instruction_noise(batch, (text_key, sbert_key), cfg.instruction_noise, (cfg.seed, step), sl, cfg.batch_size)
             batch = to_device(batch, device)
+            # Dropout (3DDA's language layers) draws from torch's global generator: seeded from (seed, step,
+            # rank), so a resumed run draws the masks the uninterrupted one drew. Each data-parallel process
+            # draws its own, so with dropout a torchrun run equals one process in distribution, not bit for bit.
+            torch.manual_seed(int(np.random.SeedSequence([cfg.seed, step, rank, 3]).generate_state(1)[0]))
             out = net(batch, text_key, to_device((t[nsl], e_pos[nsl], e_rot[nsl]), device), sbert_key)
             opt.zero_grad(set_to_none=True)
             out["loss"].backward()

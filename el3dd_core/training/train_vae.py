@@ -84,6 +84,8 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
                 if observations != "keyposes":
                     num_poses = int(h["targets"].attrs["num_poses"])
                     src = str(h["targets"].attrs.get("source", source))
+                    interpolation = {k: str(h["targets"].attrs.get(k, before)) for k, before in
+                                     (("gripper_interpolation", "step"), ("rotation_interpolation", "slerp"))}
                     actions, keys = h["actions"][:], h["keyposes"][:]
         except (OSError, KeyError) as e:
             raise DataError(f"{path}: cannot read targets/trajectory and targets/open ({e})") from None
@@ -102,7 +104,7 @@ def load_targets(data: Path, files: list[str], observations: str = "keyposes",
             trajs.append(np.repeat(traj[row[s]][None], n, 0))
             opens.append(np.repeat(opn[row[s]][None], n, 0))
             for t in range(s + 1, e):
-                tg = sample_targets(robot, t, e, num_poses, actions, src, rotation_target)
+                tg = sample_targets(robot, t, e, num_poses, actions, src, rotation_target, **interpolation)
                 trajs.append(tg["trajectory"][None].astype(np.float32))
                 opens.append(tg["open"][None].astype(np.float32))
     if not trajs:
@@ -135,7 +137,7 @@ def reconstruction_errors(vae: TrajectoryVAE, traj: torch.Tensor, opn: torch.Ten
     vae.train()
     pos = (rec["xyz"] - traj[..., :3]).norm(dim=-1)
     rot = rotation_angle_deg(sixd_to_matrix(rec["rotation_6d"].double()).numpy(), sixd_to_matrix(traj[..., 3:].double()).numpy())
-    acc = ((rec["open_logits"] > 0).float() == opn).float().mean().item()
+    acc = ((rec["open_logits"] > 0) == (opn > 0.5)).float().mean().item()  # targets may be fractional ("linear")
     return {"val_pos_mm": round(pos.mean().item() * 1000, 3), "val_pos_mm_p95": round(float(pos.quantile(0.95)) * 1000, 3),
             "val_rot_deg": round(float(rot.mean()), 3), "val_gripper_acc": round(acc, 5)}
 

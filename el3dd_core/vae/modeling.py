@@ -47,7 +47,8 @@ class TrajectoryVAE(nn.Module):
         self.register_buffer("pos_hi", torch.tensor(hi), persistent=False)
 
     def encode(self, trajectory: torch.Tensor, gripper_open: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """trajectory (B, P, 9): relative xyz (m) + 6D; gripper_open (B, P) in {0, 1} -> mean, logvar (B, T, D)."""
+        """trajectory (B, P, 9): relative xyz (m) + 6D; gripper_open (B, P) in [0, 1] (0/1, or fractional
+        between frames with linear gripper targets) -> mean, logvar (B, T, D)."""
         xyz = 2 * (trajectory[..., :3] - self.pos_lo) / (self.pos_hi - self.pos_lo) - 1
         x = torch.cat([xyz, trajectory[..., 3:], 2 * gripper_open[..., None] - 1], -1).flatten(1)
         mean, logvar = self.encoder(x).view(x.shape[0], self.cfg.latent_tokens, 2 * self.cfg.latent_dim).chunk(2, dim=-1)
