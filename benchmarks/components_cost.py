@@ -3,7 +3,7 @@ at the same config and step count, and the training-step cost of each component.
 
 Random weights, synthetic batches (the cost does not depend on the weights). The latent model
 uses a default-size trajectory VAE (4 x 8 latent); the lseg rows use the tiny LSeg (the full one
-costs 9-10 s per 384^2 image here, DESIGN §3, and is meant to run through the feature cache).
+costs 9-10 s per 384^2 image on a 2-core CPU, and is meant to run through the feature cache).
 
     python benchmarks/components_cost.py --preset desk-cpu --out benchmarks/results/components_cost_desk-cpu.json
     python benchmarks/components_cost.py --preset 3dda-calvin --out benchmarks/results/components_cost_3dda-calvin.json

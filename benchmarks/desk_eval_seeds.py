@@ -1,11 +1,11 @@
 """One policy evaluated with several `el3dd evaluate --seed`s on the same chains: each evaluation's CALVIN
 numbers, their mean, spread and a 95 % interval, and how many chains ended at the same length in all of them.
 
-Why: a closed loop amplifies the last bits of the arithmetic. Session 39's 76 %, 1.62 policy gave 68 %, 1.40 when
+Why: a closed loop amplifies the last bits of the arithmetic. A desk policy at 76 %, 1.62 gave 68 %, 1.40 when
 it was evaluated again on another machine, and held to AVX2 kernels on one machine it ran a different course in
-most chains (docs/desk-quality-log.md, session 41). One 100-chain evaluation is one draw of what the policy does; the
-sampling seed draws others. Their spread is the noise of one evaluation, apart from the spread between training
-seeds (`desk_seeds.py`).
+most chains (docs/evaluation.md, 'Parallel and distributed'). One 100-chain evaluation is one draw of what the
+policy does; the sampling seed draws others. Their spread is the noise of one evaluation, apart from the spread
+between training seeds (`desk_seeds.py`).
 
     python benchmarks/desk_eval_seeds.py RUN/eval-el3dd-p0.012 RUN/eval-el3dd-p0.012-seed1 RUN/eval-el3dd-p0.012-seed2
 

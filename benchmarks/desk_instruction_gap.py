@@ -8,7 +8,7 @@ a subtask) to the next keypose twice: once with the episode's training instructi
 the task's held-out instruction. The difference per task is the policy's language gap; a task
 whose held-out plans miss by centimetres fails in the closed loop however well it sees.
 
-Why it exists (docs/desk-quality-log.md, session 48): session 47's seed-3 policy failed ``close_drawer`` from
+Why it exists (docs/benchmarks.md, 'Desk quality'): a seed-3 desk policy failed ``close_drawer`` from
 the neutral pose in 4 of the 5 chains that start with it, in each of three evaluations; offline, the
 expert's state there with a training sentence planned to within 1-2 cm of the point above the handle,
 and with "grasp the handle and close the drawer" 5 cm short, towards where ``open_drawer``'s plans go.

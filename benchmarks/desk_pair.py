@@ -4,7 +4,7 @@ McNemar test), the success rates over the common chains, and per task how often 
 Why paired: two policies on CALVIN's same chains and seeds meet the same scenes and instructions, so the
 chains only one of them solved carry the difference; over 100 chains an exact McNemar test on those is
 sharper than comparing two success rates. What it does not see is the variance between training runs of
-one recipe (docs/desk-quality-log.md, session 25): that needs two hours with different `--train-seed`s.
+one recipe (docs/benchmarks.md, 'Desk quality'): that needs two hours with different `--train-seed`s.
 
     python benchmarks/desk_pair.py runs/a/eval-el3dd-p0.012 runs/b/eval-el3dd-p0.012 --out pair.json
     python benchmarks/desk_pair.py benchmarks/results/desk_quality_session24_fps_update.json runs/b/eval-el3dd-p0.012
@@ -29,7 +29,7 @@ from report import emit
 
 # What must match for two evaluations to have run the same chains from the same states. The evaluation
 # seed is not among them: it draws the policy's sampling noise on the same chains, so one policy under two
-# seeds pairs too (how far one evaluation of it is from another, docs/desk-quality-log.md, session 41).
+# seeds pairs too (how far one evaluation of it is from another, docs/benchmarks.md, 'Desk quality').
 SAME_CHAINS = ("env", "chains", "step_budget", "calvin_config", "instructions")
 SLOW_STEPS = 120  # a success after this many env steps is counted apart: the policy retried
 

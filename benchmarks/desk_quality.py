@@ -2,7 +2,7 @@
 baseline, trained on the same data for the same wall-clock budget, evaluated on CALVIN-protocol
 chains with held-out instructions (`--eval-instructions`: CALVIN's validation sentences by default, as
 `el3dd evaluate`); the scripted expert and a random policy as bounds.
-Targets (issue 7): EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg len >= 1.5 over 100 chains.
+Targets: EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg len >= 1.5 over 100 chains.
 
 By default the two policies train at the same time, one thread each, so that both get the same share of
 the machine (`--training together`); `--training in-turn` trains each alone on both cores (two threads),
@@ -44,7 +44,7 @@ def _run_all(cmds: list[list[str]], env: dict) -> None:
 
 
 def chain_successes(folder: Path) -> list[int]:
-    """Subtasks solved in each chain, by chain index: what a later session needs to pair its policy with
+    """Subtasks solved in each chain, by chain index: what a later run needs to pair its policy with
     this one on the same chains (an exact McNemar test) after the evaluation folders are gone."""
     from el3dd_core.evaluation.results import read_chains
 
@@ -119,7 +119,7 @@ def main() -> None:
     ap.add_argument("--bound-chains", type=int, default=None, help="Chains for the expert/random bounds (default: --chains).")
     ap.add_argument("--ema", type=float, default=0.999,
                     help="EMA decay of the weights; the EMA weights (RUN/final_ema) are evaluated. 0: the last weights "
-                         "(session 6's run, before this option).")
+                         "are evaluated.")
     ap.add_argument("--steps", type=int, default=1_000_000,
                     help="Step count of each policy (the clock stops it first unless it fits --minutes); the horizon "
                          "of a cosine schedule.")
@@ -127,7 +127,7 @@ def main() -> None:
     ap.add_argument("--train-seed", type=int, default=0,
                     help="train-ldm --seed of both policies (initial weights, batch order, noises); the evaluation's "
                          "seeds stay CALVIN's, so two seeds of one recipe are paired on the same chains. Why: whole "
-                         "tasks are learnt or not from one hour to the next (session 25), so a recipe needs two seeds.")
+                         "tasks are learnt or not from one hour to the next, so a recipe needs two seeds.")
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
     ap.add_argument("--warmup-steps", type=int, default=0)
@@ -141,7 +141,7 @@ def main() -> None:
     ap.add_argument("--evaluations", type=int, default=1,
                     help="Evaluate each policy this many times, with el3dd evaluate --seed 0..K-1 (its sampling noise) on "
                          "the same chains; the report's numbers are their means, each is listed. Why: one evaluation "
-                         "of a policy varied by about 0.2 avg len with the last bits of its arithmetic (session 41).")
+                         "of a policy varied by about 0.2 avg len with the last bits of its arithmetic.")
     ap.add_argument("--plan-pace", type=float, default=None,
                     help="Both policies' plans executed at this many metres per env step (el3dd evaluate --plan-pace; "
                          "default: one pose per step, as 3DDA); their evaluations then go to WORK/eval-NAME-pM.")
@@ -167,13 +167,13 @@ def main() -> None:
                     help="Both policies' farthest-point-sampling factor (train-ldm --fps-factor; default: the desk-cpu preset's).")
     ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
                     help="The trajectories the VAE is trained on when --work has none yet (default: --observations; "
-                         "sessions 5-14 trained it on keyposes).")
+                         "keyposes: as the earliest desk runs were trained).")
     ap.add_argument("--instructions", default="recorded", choices=("recorded", "paraphrases"),
                     help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
     ap.add_argument("--eval-instructions", default="calvin", choices=("calvin", "desk"),
                     help="el3dd evaluate --instructions of every evaluation: calvin (CALVIN's validation sentences) or "
-                         "desk (el3dd's held-out desk sentences, what evaluations were told before the option); "
-                         "calvin evaluations go to WORK/eval-NAME-calvin, desk ones where they always went.")
+                         "desk (el3dd's held-out desk sentences, what older versions told every evaluation); "
+                         "calvin evaluations go to WORK/eval-NAME-calvin, desk ones to WORK/eval-NAME, no suffix.")
     ap.add_argument("--instruction-noise", type=float, default=0.0,
                     help="train-ldm --instruction-noise of both policies (noise on the instruction vectors, relative norm).")
     ap.add_argument("--noise-draws", type=int, default=1,

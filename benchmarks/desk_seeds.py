@@ -1,8 +1,8 @@
 """One desk-quality recipe over several training seeds: each seed's CALVIN numbers, their mean, spread and a 95 %
 interval for the recipe's mean, and whether the mean meets the desk target.
 
-Why: whole tasks are learnt or not from one hour to the next (docs/desk-quality-log.md, session 25), so one hour
-says little about a recipe. Three seeds of session 35's recipe gave avg len 1.23 to 1.62. A pair of hours
+Why: whole tasks are learnt or not from one hour to the next (docs/benchmarks.md, 'Desk quality'), so one hour
+says little about a recipe. Three seeds of one desk recipe gave avg len 1.23 to 1.62. A pair of hours
 on the same chains (`desk_pair.py`) asks whether two hours differ. This asks what a user who runs the recipe
 should expect.
 
@@ -13,7 +13,7 @@ The reports must be one recipe: every setting they all record must be equal, exc
 what a run measures (its seconds, steps, validation, its data's size where the simulator rounds differently
 between CPUs, its VAE's metrics, the machine). Otherwise it stops and names the setting. `--may-differ
 steps,train_minutes_each` lets named settings differ and lists each report's value: hours stopped at a step count
-matched to another frame's hour (sessions 43-47) are one recipe but for where they stopped.
+matched to another frame's hour are one recipe but for where they stopped.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from statistics import mean, stdev
 
 from report import emit
 
-TARGET = {"success_1": 0.60, "avg_len": 1.5}  # issue 7: over 100 chains after <= 60 min on 2 cores
+TARGET = {"success_1": 0.60, "avg_len": 1.5}  # the desk target: over 100 chains after <= 60 min on 2 cores
 # What differs between hours of one recipe without changing the recipe.
 MEASURED = {"train_seed", "seconds", "policies", "machine", "met", "data", "data_segments", "data_frames", "vae",
             "evaluations"}  # how many evaluations a report's numbers average (desk_quality.py --evaluations)

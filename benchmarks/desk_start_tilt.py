@@ -1,10 +1,10 @@
 """How far off level the hand is when each subtask starts, and how often later subtasks succeed from a tilted
-hand, from the chain records of `el3dd evaluate` (each subtask's `start_pose`, recorded since session 41).
+hand, from the chain records of `el3dd evaluate` (each subtask's `start_pose`; older versions did not record it).
 
 Why: the desk expert holds the hand level (roll pi, pitch 0: within 0.005 and 0.012 rad at the 90th percentile
 of the demonstrations' frames; the home pose every chain starts from is 0.059 off), so a policy whose hand
-tilted during one subtask starts the next from a state its demonstrations never showed. Session 41 recorded
-one such later `open_drawer` (0.18 rad of roll, 0.11 of pitch at its start) that closed on the knob's edge.
+tilted during one subtask starts the next from a state its demonstrations never showed. One desk evaluation
+recorded a later `open_drawer` (0.18 rad of roll, 0.11 of pitch at its start) that closed on the knob's edge.
 This counts it over whole evaluations.
 
     python benchmarks/desk_start_tilt.py RUN/eval-el3dd-p0.012 OTHER/eval-el3dd-p0.012 --out tilt.json
@@ -39,7 +39,7 @@ def summarize(records: dict[int, dict]) -> dict:
                 continue
             (first if k == 0 else later).append((tilt(sub["start_pose"]), bool(sub["success"])))
     if not first and not later:
-        raise ValueError("no subtask has a start_pose (evaluated before session 41?)")
+        raise ValueError("no subtask has a start_pose (evaluated by an older version?)")
 
     def stats(rows: list[tuple[float, bool]]) -> dict:
         if not rows:

@@ -23,8 +23,8 @@ that farthest point sampling keeps (``"/stride=4"``, ``"/fps_factor=16"`` append
     python benchmarks/desk_train_step.py --data data/desk-h5 --batches 8 --backbones patch --noise-draws 4 \
         --threads 2 --compile eager,compiled --out benchmarks/results/desk_train_step_compile.json
 
-Samples are read as ``train-ldm`` reads them, resized to the policy's input size in the dataset (since
-session 21; before, the step resized them). The optimizer is el3dd's (fused AdamW, ``make_optimizer``).
+Samples are read as ``train-ldm`` reads them, resized to the policy's input size in the dataset (older
+versions resized them in the step). The optimizer is el3dd's (fused AdamW, ``make_optimizer``).
 
 ``ema_update_ms`` times one update of the weights' moving average (``train-ldm --ema``, once per step)
 over the first variant's trainable tensors: a loop of ``mul_``/``add_`` per tensor against el3dd's one

@@ -5,7 +5,7 @@ four ways: the VAE's reconstruction of the true latent (the ceiling), the zero l
 from pure noise (what inference does), and sampling from the noise level the latent schedule's
 training ends at, ``sqrt(abar_T) z0 + sqrt(1 - abar_T) eps`` (this start uses the true latent).
 A large gap between the last two means training never covered the noise sampling starts from
-(session 5: 3DDA's scaled_linear schedule, abar_T = 0.83). Staying still and keeping the gripper
+(as with 3DDA's scaled_linear schedule, abar_T = 0.83). Staying still and keeping the gripper
 state are printed for scale.
 
     python benchmarks/latent_sampling_check.py --policy RUN/final --data DATA --out benchmarks/results/latent_sampling_check.json

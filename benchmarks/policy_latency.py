@@ -2,7 +2,7 @@
 
 Reports full inference (encoder + N denoising steps) and one denoising step: fp32, bf16
 autocast, and fp32 with the denoiser compiled (torch.compile, as ``--inference compiled``), with FLOPs counted by torch's FlopCounterMode and the fraction of a given matmul peak.
-Reference on this machine type (DESIGN §2, issue 8): the 3DDA code takes 790-840 ms full and
+Reference on a 2-core CPU: 3DDA's own code (nickgkan/3d_diffuser_actor, CALVIN configuration) takes 790-840 ms full and
 24-31 ms per step; fp32 floor ~250 ms / 6.8 ms at ~300 GFLOP/s.
 
     python benchmarks/policy_latency.py --threads 2 --out benchmarks/results/policy_latency.json
@@ -53,7 +53,8 @@ def main() -> None:
     ap.add_argument("--preset", default="3dda-calvin")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--peak-gflops", type=float, default=300.0, help="measured fp32 matmul peak (DESIGN §8)")
+    ap.add_argument("--peak-gflops", type=float, default=300.0, help="measured fp32 matmul peak "
+                    "(torch, 2 threads: about 300 GFLOP/s on a 2-core Xeon)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

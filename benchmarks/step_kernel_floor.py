@@ -1,7 +1,7 @@
 """How fast one denoising step could be with torch's own CPU kernels: each matmul and attention
 call of a step, timed alone with warm caches, summed.
 
-Why: issue 8's per-step target (9 ms at 3dda-calvin) was set as 1.4x a floor computed from the
+Why: the per-step latency target (9 ms at 3dda-calvin) was set as 1.4x a floor computed from the
 step's FLOPs and a 2048^3 matmul peak. The step's matmuls are small (19 or 286 rows, width 192)
 and its attention has head dim 24, so the kernels run far below that peak. This script records
 the step's calls (shapes and strides) with a dispatch mode, re-runs every call in isolation

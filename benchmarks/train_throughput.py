@@ -1,6 +1,6 @@
 """Training throughput (samples/s, forward + backward + AdamW step) at a preset, with the frozen trunk
 run on pixels versus its features read from the feature cache. Random weights, synthetic batch.
-Reference (DESIGN §2): the 3DDA code does forward+backward of 4 samples in ~1.0 s on 2 threads.
+Reference: 3DDA's own code (nickgkan/3d_diffuser_actor) does forward+backward of 4 samples in ~1.0 s on 2 threads.
 
     python benchmarks/train_throughput.py --threads 2 --out benchmarks/results/train_throughput.json
 """

@@ -52,6 +52,38 @@ def results_table(summary: dict) -> Table:
     return table
 
 
+def protocol_note(summary: dict) -> str:
+    """The protocol the numbers were measured under, as one line."""
+    proto = summary.get("protocol") or {}
+    n, of = proto.get("chains", summary["chains"]), proto.get("protocol_chains")
+    chains = f"{n} of CALVIN's first {of} chains" if of not in (None, n) else f"CALVIN's first {n} chains"
+    if "shard" in proto:
+        chains += f" (shard {proto['shard'][0]}/{proto['shard'][1]})"
+    env = proto.get("env", "?") + (f" ({proto['calvin_config']})" if proto.get("calvin_config") else "")
+    return (f"protocol: --env {env}, {chains}, {proto.get('step_budget', '?')} steps per subtask, "
+            f"{instructions_note(summary)}, --seed {proto.get('seed', '?')}")
+
+
+def intervals_note(summary: dict) -> str | None:
+    """The 95 % intervals of avg len and success@1 and how they were computed (None without chains)."""
+    iv = summary.get("intervals") or {}
+    if not iv.get("avg_len") or not iv.get("success_1"):
+        return None
+    (a, b), (c, d) = iv["avg_len"], iv["success_1"]
+    return (f"95 % intervals over chains: avg len {summary['avg_len']:.2f} [{a:.2f}, {b:.2f}] (bootstrap), "
+            f"success@1 {100 * summary['success_rates'][0]:.1f}% [{100 * c:.1f}%, {100 * d:.1f}%] (Wilson)")
+
+
+def print_summary(summary: dict) -> None:
+    """The results table, the protocol and the intervals under it, and a numerics note if any."""
+    console.print(results_table(summary))
+    console.print(protocol_note(summary), highlight=False, soft_wrap=True, markup=False)
+    if note := intervals_note(summary):
+        console.print(note, highlight=False, soft_wrap=True, markup=False)
+    if note := numerics_note(summary):
+        console.print(note, highlight=False, soft_wrap=True)
+
+
 def numerics_note(summary: dict) -> str | None:
     """A line when the chains ran in more than one numerics context (a resume or merge across machines)."""
     contexts = summary.get("numerics", {})
@@ -73,7 +105,8 @@ def task_table(summary: dict) -> Table:
 
 
 def evaluate(
-    policy: str = typer.Argument(..., help="A policy folder (train-ldm run or its final/), or expert | random | zero."),
+    policy: str = typer.Argument(..., help="A policy folder, a train-ldm run (its final_ema/ when it trained with --ema, else final/), "
+                                                 "or expert | random | zero."),
     env: str = typer.Option("desk", "--env", help="desk (built in) or calvin (needs calvin_env installed)."),
     calvin_config: str = typer.Option(None, "--calvin-config",
                                       help="--env calvin: a CALVIN split folder with .hydra/merged_config.yaml (default: calvin_env's conf)."),
@@ -137,9 +170,7 @@ def evaluate(
 
         summary = run_stage(progress, lambda: run_evaluate(cfg, out, workers=workers, on_chain=on_chain, on_start=on_start),
                             (ValueError, EnvError, AgentError, ResultsError), "chains", out)
-    console.print(results_table(summary))
-    if note := numerics_note(summary):
-        console.print(note, highlight=False, soft_wrap=True)
+    print_summary(summary)
     if per_task:
         console.print(task_table(summary))
     i, n = cfg.shard
@@ -161,7 +192,5 @@ def merge_eval(
         summary = merge(dirs, out)
     except ResultsError as e:
         fail(str(e))
-    console.print(results_table(summary))
-    if note := numerics_note(summary):
-        console.print(note, highlight=False, soft_wrap=True)
+    print_summary(summary)
     console.print(f"merged {summary['chains']} chains ({instructions_note(summary)}) -> {out / 'results.json'}")

@@ -12,9 +12,9 @@ the training stage is the one that absorbs a slow machine: it gets what the budg
 stages before it (as timed, across resumes) and an estimate of the evaluation's time, up to the cap.
 On 2 cores of the machine the demo was tuned on, 30 minutes gives 60 episodes of data (about 5 minutes of
 collecting) and the full 15 minutes of training; a CPU that collects at half that speed trains for less
-and still ends near 30 minutes. Why 60: until session 17 the demo collected 16
-episodes, about two demonstrations per task, because more data had not helped the policies of early
-sessions (200 episodes against 30); the hour's recipe since then (paraphrased instructions, four
+and still ends near 30 minutes. Why 60: older versions of the demo collected 16
+episodes, about two demonstrations per task, because more data had not helped the desk's early
+recipes (200 episodes against 30); the hour's recipe now (paraphrased instructions, several
 noise draws, paced execution) was measured on 200 episodes, and collecting is now cheap (~4.7 s per
 episode on two workers), so the demo spends the time the budget had left on data.
 """
@@ -43,16 +43,17 @@ class DemoConfig:
     ema_decay: the policy evaluated is the exponential moving average of its weights (``final_ema``);
     0 evaluates the last weights. Why: at batch 8 the last weights are a noisy point of the
     optimisation (the keypose error of a 60-minute desk policy jumped between 77 and 110 mm from
-    one checkpoint to the next), and their average solved twice as many first subtasks (session 6).
+    one checkpoint to the next), and their average solved twice as many first subtasks (measured on the desk).
     observations / noise_draws: train-ldm's ``--observations`` (the VAE is trained on the same) and
     ``--noise-draws``; "mixed" and 8 (with the desk-cpu preset's FPS tokens once per observation) are
-    the desk recipe that held over two training seeds (sessions 11, 24 and 26).
+    the desk recipe that held over two training seeds (docs/benchmarks.md, 'Desk quality').
     plan_pace: metres per env step at which the evaluated plans are executed (``evaluate --plan-pace``);
     None executes every pose of a plan, one per step, as 3DDA. Why 0.012: the desk expert's pace;
-    one pose per step made the desk policies creep (session 17: 23 % -> 49 % success@1 for one policy).
+    one pose per step made the desk policies creep (measured on the desk: 23 % -> 49 % success@1 for
+    one policy; docs/benchmarks.md, 'Desk quality').
     lr: the policy's constant AdamW rate. Why 6e-4, twice 3DDA's 3e-4: a desk hour is short of steps,
-        and two training seeds at 6e-4 (avg len 1.24 and 0.95 over 100 chains, sessions 33-34) both
-        beat every one-process hour at 3e-4 (0.52-0.88); 1.2e-3 was worse than 6e-4 (session 34).
+        and two training seeds at 6e-4 (avg len 1.24 and 0.95 over 100 chains) both beat every
+        one-process hour at 3e-4 (0.52-0.88); 1.2e-3 was worse than 6e-4 (docs/benchmarks.md, 'Desk quality').
     """
 
     minutes: float = 30.0
@@ -96,9 +97,9 @@ class DemoConfig:
         """The policy's training time: ``train_minutes`` when set, else what the budget leaves after
         ``spent_s`` (the stages before training) and the evaluation's estimate, at most half the budget
         and at least a minute. Why the estimate is 2 x a collected episode's seconds per chain: both are
-        the simulator's stepping on the same workers; session 18 measured 7.8 s per evaluated (paced) chain
-        against 4.5 s per collected episode. Plus 30 s for the recording, and 45 s for what no stage
-        times (start-up, loading models between stages, exit): session 27's demo spent 44.5 s of its
+        the simulator's stepping on the same workers; the machine the demo was tuned on took 7.8 s per
+        evaluated (paced) chain against 4.5 s per collected episode. Plus 30 s for the recording, and 45 s for
+        what no stage times (start-up, loading models between stages, exit): a measured demo spent 44.5 s of its
         29.85 minutes outside its stages, so without them the demo ended on its budget's edge."""
         if self.train_minutes is not None:
             return self.train_minutes
@@ -115,8 +116,8 @@ class DemoConfig:
 
 def started_lr(run: Path, lr: float) -> float:
     """The rate a half-trained demo policy in ``run`` was started with, else ``lr``. Why: train-ldm
-    refuses to resume at another rate, and a demo folder begun before the demo's rate changed (3e-4
-    until session 34) should finish as it began, not stop with that error."""
+    refuses to resume at another rate, and a demo folder begun by an older version at another rate
+    (3e-4) should finish as it began, not stop with that error."""
     started = run / "train_config.json"
     if not started.exists():
         return lr
@@ -236,7 +237,7 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
                            instructions="paraphrases", observations=cfg.observations,
                            noise_draws=cfg.noise_draws, lr=started_lr(run, cfg.lr))
         # the policy plans in its VAE's rotation frame: the preset's, or "relative" in a demo folder whose VAE
-        # was trained before the desk-cpu preset moved to "yaw-relative" (session 45)
+        # was trained by an older version, before the desk-cpu preset planned in "yaw-relative"
         policy_config = preset("desk-cpu")
         policy_config.rotation_target = json.loads((vae_dir / "final" / "config.json").read_text()).get("rotation_target", "relative")
         tick = stage("train-ldm", None)

@@ -2,7 +2,7 @@
 
 Why: a closed loop amplifies rounding. The same desk policy on the same 100 chains and seeds ran
 the same course in only 24 of them when torch, MKL and oneDNN were held to AVX2 kernels instead of
-AVX-512 (docs/desk-quality-log.md, session 41), and one worker's thread count changes the order of its
+AVX-512 (docs/evaluation.md, 'Parallel and distributed'), and one worker's thread count changes the order of its
 sums, so a chain's course also depends on the threads per worker. An evaluation repeats
 bit for bit only in the same context: the same CPU (its vector instructions), torch build, thread
 count and kernel-selection variables. ``evaluate`` stamps each chain with the context's short id,

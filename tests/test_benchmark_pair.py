@@ -41,7 +41,7 @@ def test_exact_mcnemar_matches_the_binomial_by_hand(bench):
 
 
 def test_a_small_p_value_is_reported_in_significant_figures_not_as_zero(bench, tmp_path):
-    """Session 55's bug: the report rounded p to 4 decimals, so 42 chains solved by A alone against 9 by B
+    """Bug: the report rounded p to 4 decimals, so 42 chains solved by A alone against 9 by B
     (p = 3.4e-06) read as p = 0.0."""
     a = _evaluation(tmp_path / "a", {i: 1 if i < 42 else 0 for i in range(51)})
     b = _evaluation(tmp_path / "b", {i: 0 if i < 42 else 1 for i in range(51)})

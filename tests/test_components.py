@@ -179,7 +179,7 @@ def test_sbert_changes_the_language_tokens():
 
 
 def test_loading_sbert_draws_no_progress_bar_of_its_own(capfd):
-    """transformers draws a "Loading weights" bar, which broke into the demo's output (session 6)."""
+    """transformers draws a "Loading weights" bar, which broke into the demo's output."""
     from transformers.utils import logging as hf_logging
 
     from el3dd_core.encoders.text import load_sbert
@@ -266,7 +266,7 @@ def test_vae_checkpoint_errors(tmp_path):
 
 @pytest.mark.slow
 def test_vae_meets_the_reconstruction_targets_on_held_out_episodes(tmp_path):
-    """The issue's bounds (<= 5 mm, <= 3 deg, >= 99 % gripper) on episodes the VAE never saw."""
+    """The VAE's reconstruction targets (<= 5 mm, <= 3 deg, >= 99 % gripper) on episodes the VAE never saw."""
     from el3dd_core.data.collect import CollectConfig, collect
     from el3dd_core.data.preprocess import PreprocessConfig, preprocess
 

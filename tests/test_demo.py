@@ -46,7 +46,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
 def test_demo_config_derives_the_budget():
     cfg = DemoConfig(minutes=30)
     assert cfg.episodes == 60 and cfg.train_minutes is None and cfg.max_train_minutes == 15
-    # session 18's machine: collect 4.5 s per episode, 5.7 minutes before training -> the whole 15 minutes
+    # the machine the demo was tuned on: collect 4.5 s per episode, 5.7 minutes before training -> the whole 15 minutes
     assert cfg.training_minutes(5.7 * 60, 4.5) == 15
     # a machine at half the speed: 11.4 minutes spent, 9 s per episode
     # -> 30 - 11.4 - (6 evaluating + 0.5 recording + 0.75 unstaged) = 11.35 minutes

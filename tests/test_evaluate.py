@@ -32,7 +32,7 @@ def _chain_cache(tmp_path_factory, monkeypatch):
 
 
 def test_chains_read_from_the_cache_are_the_chains_drawn(tmp_path, monkeypatch):
-    # Bug (session 52): states read back from the cache had sorted keys, which changed CALVIN's block
+    # Bug: states read back from the cache had sorted keys, which changed CALVIN's block
     # placement of every start state; an evaluation then ran other scenes than the first one on the machine.
     monkeypatch.setenv("EL3DD_CACHE", str(tmp_path / "cache"))
     first = evaluate(EvalConfig(policy="expert", chains=4, shard=(1, 4)), tmp_path / "drawn")
@@ -321,7 +321,7 @@ def test_workers_never_oversubscribe_the_threads_they_were_given():
 
 
 def test_chains_are_stamped_with_the_numerics_context_and_merges_keep_every_context(tmp_path, monkeypatch):
-    """Session 41: a learned policy's chains change course with the CPU's vector kernels and threads, so each
+    """A learned policy's chains change course with the CPU's vector kernels and threads, so each
     chain says where it ran, and a folder resumed or merged across machines lists every context."""
     from el3dd_cli.evaluate import numerics_note
 

@@ -192,7 +192,7 @@ def test_presets_and_bad_config():
     assert preset("3dda-calvin").embedding_dim == 192 and preset("3dda-calvin").tokens_per_camera == 400
     assert preset("desk-cpu").backbone == "patch" and preset("desk-cpu").rotary_scale == 300.0
     assert preset("3dda-calvin").rotary_scale == 1.0 and preset("3dda-calvin").token_stride == 8
-    # 3DDA's Euler deltas for the reference sizes; the desk's level hand (session 45) for desk-cpu
+    # 3DDA's Euler deltas for the reference sizes; the desk's level hand for desk-cpu
     assert preset("3dda-calvin").rotation_target == "relative" and preset("desk-cpu").rotation_target == "yaw-relative"
     with pytest.raises(ValueError, match="unknown preset"):
         preset("huge")

@@ -83,7 +83,7 @@ def test_initial_state_mapping_matches_calvin(reference_dir):
 
 
 def test_a_state_read_back_with_sorted_keys_is_placed_as_calvin_places_it():
-    # Bug (session 52): the chain cache is JSON with sorted keys, and CALVIN's placement seed hashes
+    # Bug: the chain cache is JSON with sorted keys, and CALVIN's placement seed hashes
     # str(state.values()), so every evaluation that read its chains from the cache placed the blocks elsewhere.
     for state in initial_states():
         read_back = json.loads(json.dumps(state, sort_keys=True))

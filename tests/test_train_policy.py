@@ -86,7 +86,7 @@ from el3dd_core.training.train_policy import TrainConfig, train
 cfg = TrainConfig(steps=3, batch_size=4, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=5, compile=sys.argv[3])
 train(sys.argv[1], sys.argv[2], cfg, policy_config=PolicyConfig(**%r))
 # Every process returns with rank 0's final weights written and the group it started destroyed (a process
-# that exited with its gloo group alive while rank 0 still saved died with SIGABRT once in CI, session 49).
+# that exited with its gloo group alive while rank 0 still saved died with SIGABRT once in CI).
 import pathlib, torch.distributed as dist
 assert not dist.is_initialized(), "train left its process group alive"
 assert (pathlib.Path(sys.argv[2]) / "final" / "model.safetensors").exists(), "returned before rank 0 saved"
@@ -97,7 +97,7 @@ assert (pathlib.Path(sys.argv[2]) / "final" / "model.safetensors").exists(), "re
 def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
     """Two gloo processes learn the weights of one eager process with the same global batch. Compiled, the
     step is one graph with the gradients' all-reduce after it (dynamo's DDP graph splitting off): with the
-    splitting, a compiled step of two processes cost twice a single process's on the desk (session 30)."""
+    splitting, a compiled step of two processes cost twice a single process's on the desk."""
     script = tmp_path / "ddp.py"
     script.write_text(_DDP)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -270,7 +270,7 @@ def test_compiled_inference_matches_eager(tiny_policy, desk):
 
 def test_resume_refuses_another_policy_config(h5data, tmp_path):
     """A run resumed under another config (another preset, or a default that changed since it started,
-    like the latent schedule in session 5) would silently train the weights under new rules: refused."""
+    like the latent schedule once did) would silently train the weights under new rules: refused."""
     import json
 
     train(h5data, tmp_path / "r", _cfg(steps=2), policy_config=PolicyConfig(**TINY))
@@ -315,7 +315,7 @@ def test_unfinished_cosine_schedule_is_noted():
 
 
 def test_cli_notes_a_cosine_schedule_the_clock_stopped(h5data, tmp_path):
-    """Session 36's trap: a budgeted cosine run with more --steps than the clock allows ends at a high rate."""
+    """What the note catches: a budgeted cosine run with more --steps than the clock allows ends at a high rate."""
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"),
                         "--steps", "50", "--lr-schedule", "cosine", "--max-minutes", "0.0001",
                         "--val-every", "0", "--checkpoint-every", "0"], capture_output=True, text=True)
@@ -554,8 +554,8 @@ def test_samples_resized_to_the_model_equal_the_policy_resizing_a_batch(h5data):
 
 
 def test_validation_builds_no_autograd_graph(h5data, tmp_path, monkeypatch):
-    """Session 48 put a helper between ``validate`` and its ``torch.no_grad`` decorator; validation then
-    sampled with autograd on (same numbers, a graph per denoising step). It must sample without one."""
+    """Bug: a helper put between ``validate`` and its ``torch.no_grad`` decorator made validation
+    sample with autograd on (same numbers, a graph per denoising step). It must sample without one."""
     from el3dd_core.policy.modeling import DiffuserActor
 
     seen = []

@@ -1,6 +1,7 @@
 """``el3dd collect``: scripted-expert chains on the desk, recorded in CALVIN's on-disk layout.
 
-Layout written (CALVIN's, DESIGN §4): ``episode_%07d.npz`` per control step with CALVIN's keys,
+Layout written (CALVIN's dataset layout, mees/calvin ``dataset/README.md``): ``episode_%07d.npz``
+per control step with CALVIN's keys,
 ``ep_start_end_ids.npy``, ``ep_lens.npy``, ``scene_info.npy``, ``statistics.yaml``,
 ``lang_annotations/auto_lang_ann.npy``, plus ``cameras.json`` and ``collect.json`` (our manifest).
 
@@ -51,14 +52,14 @@ class CollectConfig:
         retreat that "skill" adds are left out, so the next subtask starts where the task's motion
         ended. Blocks are pushed 0.16 m instead of 0.13 (which ends 0-7 mm past CALVIN's 0.10).
         Why: policies plan keyposes to within a centimetre or two, and pushes and drawers that stop
-        just short failed (docs/desk-quality-log.md, session 50).
+        just short failed (docs/benchmarks.md, 'Desk quality').
     recoveries: the fraction of subtasks with a grasp (lift, rotate, unstack, drawer, slider, switch)
         whose expert first misses it: goes down 2-5 cm beside the grasp, closes (on nothing or an edge), then
         opens, backs off and does the task. The miss is recorded but outside the annotation, which
         starts on the closed, empty gripper, so a policy trained on the annotations learns the
         recovery and not the miss. Why: evaluated desk policies miss grasps by a few centimetres and
         then pull with an empty gripper for the rest of the subtask, a state their demonstrations
-        never show (docs/desk-quality-log.md, session 22). 0 = none (the data of earlier versions).
+        never show (observed on the desk). 0 = none (the data of earlier versions).
     instructions: the sentences a subtask's annotation is drawn from, one at random per subtask:
         "calvin" (CALVIN's training annotations, ``new_playtable.yaml``, 7 to 20 per task; never one of
         CALVIN's validation sentences, which ``evaluate`` gives by default) or "desk" (el3dd's ten

@@ -49,7 +49,7 @@ class DatasetConfig:
         sentences, ``paraphrases.json`` written by preprocess). Why: a segment was recorded with one
         sentence, so with "recorded" a task's samples see only the few sentences its segments drew,
         and a desk policy solved 13 of 40 first subtasks given a training sentence but 2 of 40 given
-        the held-out one (docs/desk-quality-log.md, session 15): it had learnt the sentences, not the task.
+        the held-out one (docs/benchmarks.md, 'Desk quality'): it had learnt the sentences, not the task.
     rotation_target: "relative" (3DDA), "world" or "yaw-relative": the frame of the targets' rotations
         (``PolicyConfig.rotation_target``).
     euler_convention: how a "relative" target's Euler difference becomes its 6D rotation
@@ -391,7 +391,7 @@ def read_paraphrases(root: Path, embeddings: dict) -> dict[str, list[str]]:
     """task -> training sentences from ``root/paraphrases.json``, each checked to have every embedding."""
     path = root / "paraphrases.json"
     if not path.exists():
-        raise DataError(f"{path}: missing (datasets preprocessed before session 15 have none); run el3dd "
+        raise DataError(f"{path}: missing (datasets preprocessed by older versions have none); run el3dd "
                         f"preprocess again with the same --out, which only adds it, or use --instructions recorded")
     try:
         tasks = json.loads(path.read_text())["tasks"]

@@ -1,7 +1,7 @@
 """``el3dd preprocess``: a CALVIN split -> one h5 file per annotated segment + meta.json.
 
 One code path for real CALVIN data and ``collect`` output. Camera parameters come from CALVIN's
-fixed static camera and the rigid gripper camera (DESIGN §5), so no simulator is needed.
+fixed static camera and the rigid gripper camera (``sim/cameras.py``), so no simulator is needed.
 The schema is documented in ``docs/data-format.md``; ``SCHEMA_VERSION`` changes with it.
 """
 

@@ -1,6 +1,6 @@
 """LSeg's image encoder: a ViT with a DPT decoder giving CLIP-aligned 512-d per-pixel features.
 
-Written from LSeg's published architecture (DESIGN §3), with configurable sizes: ``LSegConfig()``
+Written from LSeg's published architecture (Li et al. 2022, isl-org/lang-seg), with configurable sizes: ``LSegConfig()``
 is the released ``demo_e200.ckpt`` (ViT-L/16 at 384, hooks after blocks 5/11/17/23, DPT with
 256 features). ``load_lseg_checkpoint`` maps that checkpoint's keys onto this module strictly:
 every key is either loaded (shape-checked) or on a short, documented ignore list, and anything

@@ -10,12 +10,11 @@ images only when it plans, and executes its plan (absolute poses, gripper +-1) f
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-
-from el3dd_core.sim import cameras as C
 
 REFERENCE_AGENTS = ("expert", "random", "zero")
 Observe = Callable[[tuple], dict]
@@ -26,70 +25,63 @@ class AgentError(ValueError):
 
 
 class PolicyAgent:
-    """A checkpoint written by ``el3dd train-ldm`` (its ``final``/``final_ema`` folder or the run)."""
+    """A checkpoint written by ``el3dd train-ldm`` (a policy folder or the run, ``policy_folder``).
+
+    The planning, pacing, re-planning and pose history are ``el3dd_core.policy.inference.Policy``'s
+    ``reset``/``select_action``, the loop a user's own code runs; this agent adds the simulator's
+    camera check and renders images only when the policy plans."""
 
     def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
                  inference_steps: int | None = None, inference: str = "eager", candidates: int = 1,
                  plan_pace: float | None = None, sampler: str | None = None, device: str = "cpu"):
-        from el3dd_core.diffusion.scheduler import SAMPLERS
         from el3dd_core.policy.inference import Policy
+        from el3dd_core.policy.modeling import CheckpointError
 
-        if candidates < 1:
-            raise AgentError(f"--candidates must be >= 1, got {candidates}")
-        if sampler is not None and sampler not in SAMPLERS:
-            raise AgentError(f"--sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
-        if sampler == "ddim-zero" and candidates > 1:
-            raise AgentError("--sampler ddim-zero draws one deterministic plan per observation: --candidates must be 1")
-        self.sampler = sampler
-        self.candidates = candidates
         self.path = resolve_policy_path(path)
-        self.policy = Policy.from_pretrained(self.path, inference=inference, device=device)
+        try:
+            self.policy = Policy.from_pretrained(self.path, inference=inference, device=device,
+                                                 inference_steps=inference_steps, candidates=candidates, sampler=sampler,
+                                                 replan_every=replan_every, plan_pace=plan_pace)
+        except CheckpointError:
+            raise
+        except ValueError as e:  # a setting out of range: name it as the evaluation's option
+            raise AgentError(_as_option(str(e))) from None
         missing = [c for c in self.policy.cameras if c not in env_cameras]
         if missing:
             raise AgentError(f"{self.path}: trained on camera(s) {', '.join(missing)} that this simulator does not have "
                              f"(it has {', '.join(env_cameras)})")
-        self.image_shapes = {c: tuple(s) for c, s in self.policy.processor.get(
-            "camera_shapes", {c: (C.CAMERAS[c].height, C.CAMERAS[c].width) for c in self.policy.cameras}).items()}
-        horizon = self.policy.model.cfg.num_poses
-        if replan_every is not None and not 1 <= replan_every <= horizon:
-            raise AgentError(f"--replan-every must be in 1..{horizon} (the policy plans {horizon} poses)")
-        self.replan_every = replan_every or horizon
-        if plan_pace is not None and not plan_pace > 0:
-            raise AgentError(f"--plan-pace must be a positive distance per step in metres, got {plan_pace}")
-        self.plan_pace = plan_pace
-        self.inference_steps = inference_steps
-        self.plans = 0
-        self.last_plan = None
+
+    @property
+    def plans(self) -> int:
+        """Plans made since loading."""
+        return self.policy.plans
+
+    @property
+    def last_plan(self):
+        """The latest plan's world xyz and gripper, (P, 4)."""
+        return self.policy.last_plan
+
+    @property
+    def replan_every(self) -> int:
+        return self.policy.replan_every
+
+    @property
+    def plan_pace(self) -> float | None:
+        return self.policy.plan_pace
 
     def reset(self, task: str, instruction: str, seed) -> None:
-        import torch
-
-        self.instruction = instruction
-        self.generator = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
-        self.plan: list[tuple] = []
-        self.history: list[np.ndarray] = []  # robot_obs at this subtask's earlier plans (a policy with history > 1)
-
-    def _check_images(self, obs: dict) -> None:
-        for cam, shape in self.image_shapes.items():
-            got = tuple(np.asarray(obs["rgb_obs"][f"rgb_{cam}"]).shape[:2])
-            if got != shape:
-                raise AgentError(f"{self.path}: trained on {cam} images of {shape[0]}x{shape[1]}, "
-                                 f"the simulator renders {got[0]}x{got[1]}")
+        self.policy.reset(instruction, seed)
 
     def act(self, observe: Observe):
-        if not self.plan:
-            obs = observe(self.policy.cameras)
-            if self.plans == 0:
-                self._check_images(obs)
-            out = self.policy.predict(obs, self.instruction, self.generator, self.inference_steps,
-                                      candidates=self.candidates, sampler=self.sampler, history=self.history)
-            self.history = (self.history + [np.asarray(obs["robot_obs"], dtype=np.float64)])[-8:]
-            self.plans += 1
-            self.last_plan = np.concatenate([out["xyz"], out["gripper"][:, None]], axis=1)
-            keep = paced_indices(np.asarray(obs["robot_obs"])[:6], out["xyz"][: self.replan_every],
-                                 out["euler"][: self.replan_every], self.plan_pace)
-            self.plan = [(out["xyz"][i], out["euler"][i], (float(out["gripper"][i]),)) for i in keep]
-        return self.plan.pop(0)
+        return self.policy.select_action(observe)
+
+
+_OPTIONS = ("replan_every", "plan_pace", "candidates", "sampler", "inference_steps")
+
+
+def _as_option(message: str) -> str:
+    """``Policy``'s message about a parameter, worded with ``el3dd evaluate``'s option (``--plan-pace``)."""
+    return re.sub(rf"\b({'|'.join(_OPTIONS)})\b(?= must| ddim-zero)", lambda m: "--" + m[1].replace("_", "-"), message)
 
 
 RAD_PER_METRE = 0.06 / 0.012  # the desk expert's top speeds: 0.06 rad and 0.012 m per step
@@ -102,7 +94,7 @@ def paced_indices(tcp: np.ndarray, xyz: np.ndarray, euler: np.ndarray, pace: flo
     among them, as the plan's path needs at that speed (and at ``RAD_PER_METRE`` times it in rotation).
     Why: a plan is P poses whether it spans 20 cm or 2 mm, so one pose per step spends P steps on a
     plan to a keypose the demonstrations reached in one or two; on the desk, policies ran out of the
-    step budget creeping (docs/desk-quality-log.md, session 17).
+    step budget creeping (docs/desk-quality-log.md).
     """
     n = len(xyz)
     if pace is None or n == 0:
@@ -166,13 +158,21 @@ class ZeroAgent:
         return np.array([0, 0, 0, 0, 0, 0, 1.0])
 
 
-def resolve_policy_path(path: str | Path) -> Path:
-    """A run folder means its ``final`` policy; any folder must hold processor.json + weights."""
+def policy_folder(path: str | Path) -> Path:
+    """The policy folder ``path`` names: a folder holding processor.json + weights, or a ``train-ldm``
+    run folder, meaning its EMA weights (``final_ema``) when the run trained with an EMA, else ``final``.
+
+    A run trained with an EMA: ``final_ema`` holds a policy and the run's ``train_config.json`` (when it
+    has a readable one) gives a nonzero ``ema_decay``, so a ``final_ema`` left from an earlier run in the
+    folder is not taken for this run's weights."""
     p = Path(path)
     if not p.exists():
-        raise AgentError(f"{p}: no such file or folder (give a policy folder or one of {', '.join(REFERENCE_AGENTS)})")
-    if not (p / "processor.json").exists() and (p / "final" / "processor.json").exists():
-        p = p / "final"
+        raise AgentError(f"{p}: no such file or folder")
+    if not (p / "processor.json").exists():
+        if (p / "final_ema" / "processor.json").exists() and _trained_with_ema(p):
+            p = p / "final_ema"
+        elif (p / "final" / "processor.json").exists():
+            p = p / "final"
     if not (p / "processor.json").exists() or not (p / "model.safetensors").exists():
         raise AgentError(f"{p}: holds no el3dd policy (expected model.safetensors, config.json and processor.json, "
                          "as written by el3dd train-ldm)")
@@ -181,6 +181,20 @@ def resolve_policy_path(path: str | Path) -> Path:
     except json.JSONDecodeError as e:
         raise AgentError(f"{p / 'processor.json'}: not valid JSON ({e})") from None
     return p
+
+
+def _trained_with_ema(run: Path) -> bool:
+    try:
+        return bool(json.loads((run / "train_config.json").read_text())["train"]["ema_decay"])
+    except (OSError, ValueError, KeyError, TypeError):  # no readable run config: final_ema says it
+        return True
+
+
+def resolve_policy_path(path: str | Path) -> Path:
+    """``policy_folder`` for ``el3dd evaluate``'s policy argument, which may also name a reference agent."""
+    if not Path(path).exists():
+        raise AgentError(f"{path}: no such file or folder (give a policy folder or one of {', '.join(REFERENCE_AGENTS)})")
+    return policy_folder(path)
 
 
 def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,

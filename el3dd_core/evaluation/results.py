@@ -4,13 +4,19 @@ Each finished chain is appended to ``chains-<i>-of-<n>.jsonl`` as one line and f
 interrupted evaluation loses at most the chains in flight. ``eval_config.json`` pins what the
 log was produced with; resuming or merging under a different configuration is refused rather
 than mixing results.
+
+A summary states its protocol (env, chains, step budget, instruction set, seed) and 95 % intervals
+for avg len and success@1 (``intervals``), recomputed from the chains whenever shards are merged.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
+
+import numpy as np
 
 from el3dd_core.io import write_json
 from el3dd_core.tasks.symbolic import TASK_NAMES
@@ -26,8 +32,13 @@ LEGACY = {"instructions": "desk"}
 
 
 def with_legacy(config: dict) -> dict:
-    """A pinned config with the settings that folders from before them ran with filled in."""
-    return {**LEGACY, **config}
+    """A pinned config with the settings that folders from before them ran with filled in. Older
+    folders pinned a run folder as given, which then meant its ``final`` weights."""
+    config = {**LEGACY, **config}
+    run = Path(str(config.get("policy", "")))
+    if run.is_absolute() and not (run / "processor.json").exists() and (run / "final" / "processor.json").exists():
+        config["policy"] = str(run / "final")
+    return config
 
 
 def _instruction_set(name: str) -> str:
@@ -107,9 +118,81 @@ def numerics_summary(records: list[dict], contexts: dict[str, dict]) -> dict[str
     return {k: {**contexts.get(k, {}), "chains": c} for k, c in sorted(counts.items())}
 
 
+Z_95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+INTERVAL_METHOD = (f"95 %: success_1 Wilson score interval over chains; avg_len percentile bootstrap over chains "
+                   f"({BOOTSTRAP_RESAMPLES} resamples, numpy default_rng({BOOTSTRAP_SEED}))")
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> list[float] | None:
+    """The Wilson score interval of a success rate: ``successes`` of ``n`` chains (None for no chains).
+
+    Why Wilson rather than the normal (Wald) interval p +- z sqrt(p(1-p)/n): success@1 of a weak policy
+    is near 0 and of the expert near 1, where Wald's interval has zero width at 0 or 1 and leaves [0, 1];
+    Wilson's stays inside [0, 1], has close to its nominal coverage down to a few chains, and is what
+    inverting the score test gives."""
+    if n <= 0:
+        return None
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return [max(0.0, centre - half), min(1.0, centre + half)]
+
+
+def bootstrap_interval(values, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                       level: float = 0.95) -> list[float] | None:
+    """The percentile bootstrap interval of the mean of ``values`` (one per chain; None for none).
+
+    Each resample draws len(values) chains with replacement; a resample's mean depends only on how many
+    of each distinct value it drew, so the counts are drawn at once (multinomial with the observed
+    frequencies), which is the same bootstrap at the cost of ``resamples`` x 6 numbers for CALVIN's
+    lengths 0..5. ``default_rng(seed)`` fixes it: a summary and its recomputation from the same chains
+    (a merge, a resume) give the same interval.
+
+    Why a bootstrap rather than a t interval: a chain's length is bounded to 0..5 and far from normal
+    (it piles up at 0 for a weak policy and at 5 for the expert), and at the tens to hundreds of chains
+    a desk evaluation runs, a t interval is symmetric about a skewed mean and can leave [0, 5]; the
+    percentile bootstrap stays within the lengths observed and follows the skew. From 100 chains on the
+    two agree to about 0.01; at 20 the bootstrap is a little narrower (it resamples with the observed
+    spread, not the n - 1 corrected one), the percentile bootstrap's known optimism at few chains.
+    Neither widens when every chain has the same length: then the interval is the point, and only more
+    chains (or another seed) say more."""
+    v = np.asarray(values, dtype=np.float64)
+    n = len(v)
+    if n == 0:
+        return None
+    levels, counts = np.unique(v, return_counts=True)
+    draws = np.random.default_rng(seed).multinomial(n, counts / n, size=resamples)
+    means = draws @ levels / n
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return [float(lo), float(hi)]
+
+
+def intervals(records: list[dict]) -> dict:
+    """95 % intervals over the chains: ``avg_len`` (bootstrap) and ``success_1`` (Wilson)."""
+    lengths = [r["success"] for r in records]
+    return {"avg_len": bootstrap_interval(lengths), "success_1": wilson_interval(sum(l >= 1 for l in lengths), len(lengths)),
+            "level": 0.95, "method": INTERVAL_METHOD}
+
+
+def protocol(config: dict, chains: int) -> dict:
+    """What the numbers were measured under: env, chains (``chains`` evaluated of CALVIN's first
+    ``protocol_chains``), step budget, instruction set, the sampling seed, and the shard when sharded."""
+    config = with_legacy(config)
+    out = {"env": config.get("env"), "chains": chains, "protocol_chains": config.get("chains", chains),
+           "step_budget": config.get("step_budget"), "instructions": config["instructions"], "seed": config.get("seed")}
+    if config.get("calvin_config") is not None:
+        out["calvin_config"] = config["calvin_config"]
+    shard = config.get("shard")
+    if shard is not None and shard[1] > 1:
+        out["shard"] = list(shard)
+    return out
+
+
 def summarize(records: list[dict], config: dict, contexts: dict[str, dict] | None = None) -> dict:
     """CALVIN's numbers: success rate of 1..5 subtasks in a row, average length, per-task counts,
-    and the numerics contexts the chains ran in."""
+    the numerics contexts the chains ran in, the protocol and 95 % intervals (``intervals``)."""
     n = len(records)
     lengths = [r["success"] for r in records]
     per_task = {t: {"success": 0, "total": 0} for t in TASK_NAMES}
@@ -127,6 +210,8 @@ def summarize(records: list[dict], config: dict, contexts: dict[str, dict] | Non
         "chain_seconds": sum(r.get("seconds", 0.0) for r in records),
         "numerics": numerics_summary(records, contexts or {}),
         "instructions": with_legacy(config)["instructions"],
+        "protocol": protocol(config, n),
+        "intervals": intervals(records),
         "config": config,
     }
 

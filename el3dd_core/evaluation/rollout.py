@@ -1,4 +1,5 @@
-"""One evaluation chain under CALVIN's protocol (DESIGN §6).
+"""One evaluation chain under CALVIN's protocol
+(mees/calvin, ``calvin_models/calvin_agent/evaluation/evaluate_policy.py``).
 
 Reset once per chain from the symbolic initial state; for each of the 5 subtasks the agent is
 reset with the task's sentence of the evaluation's instruction set (CALVIN's validation sentence by

@@ -125,7 +125,15 @@ class EvalConfig:
         d.pop("device")  # the reference agents compute nothing on it
         if self.policy not in REFERENCE_AGENTS and resolve_device(self.device).type != "cpu":
             d["device"] = resolve_device(self.device).type
-        d["policy"] = str(Path(self.policy).resolve()) if self.policy not in REFERENCE_AGENTS else self.policy
+        if self.policy in REFERENCE_AGENTS:
+            d["policy"] = self.policy
+        else:  # the weights evaluated: a run folder's final_ema or final, as the agent resolves it
+            from el3dd_core.evaluation.agents import AgentError, resolve_policy_path
+
+            try:
+                d["policy"] = str(resolve_policy_path(self.policy).resolve())
+            except AgentError:
+                d["policy"] = str(Path(self.policy).resolve())
         return d
 
 

@@ -78,7 +78,7 @@ def keyposes(tcp_pos: np.ndarray, gripper_open: np.ndarray, top_fraction: float 
     is trained to move to the commanded pose one or two steps on. On the 200-episode desk set, 307
     of 862 segments had their first keypose at frame 1 and 208 at frame 2 ("largest-peaks").
     "gap" made desk policies' first plans as long as the expert's first move, but not their closed
-    loop better (docs/desk-quality-log.md), so "3dda" stays the default. Gripper changes are
+    loop better (docs/benchmarks.md, 'Desk quality'), so "3dda" stays the default. Gripper changes are
     keyposes at any frame: they are events.
     """
     if start not in KEYPOSE_STARTS:

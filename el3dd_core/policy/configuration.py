@@ -1,7 +1,7 @@
 """Typed policy configuration with presets (``3dda-calvin``: the reference sizes; ``desk-cpu``: small).
 
-``desk-cpu`` has used the ``patch`` backbone since session 13 (the ``cnn`` one before: ``--backbone cnn``
-reproduces the earlier desk runs); docs/policy.md says why.
+``desk-cpu`` uses the ``patch`` backbone (older versions of the preset used ``cnn``: ``--backbone cnn``
+reproduces their desk runs); docs/policy.md says why.
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ class PolicyConfig:
         same pixel offset points another way on the table after a yaw; the world offsets say it
         directly, and also carry the patch's 3D shape (a block's top against the table 5 cm below).
         It costs one wider linear layer (a desk-cpu step about the same time). Measured over the desk
-        hour it is worse: 37 % success@1 against 52 % for "rgb" beside it (docs/desk-quality-log.md, session
-        32), so both presets keep "rgb". Configs saved before the field existed load as "rgb".
+        hour it is worse: 37 % success@1 against 52 % for "rgb" beside it (docs/benchmarks.md, 'Desk
+        quality'), so both presets keep "rgb". Configs saved before the field existed load as "rgb".
     fps_factor: scene tokens are subsampled by farthest point sampling to ceil(N / fps_factor).
     position_bounds: (min xyz, max xyz) used to normalise relative positions to [-1, 1].
     rotary_scale: every frequency of the 3D rotary encoding is multiplied by this (3DDA: 1). Why:
@@ -86,10 +86,10 @@ class PolicyConfig:
         orientation; positions stay relative to the gripper either way). Why "world": the desk expert
         holds the hand level, so relative targets teach "keep the current tilt"; a policy whose hand
         tilted during one subtask kept the tilt into the next and closed on a knob's edge
-        (docs/desk-quality-log.md, session 41). "yaw-relative": the world's roll and pitch, the yaw relative
+        (docs/benchmarks.md, 'Desk quality'). "yaw-relative": the world's roll and pitch, the yaw relative
         to the gripper's (``geometry.trajectory.rotations_from_relative``): level like "world", without
         the desk's absolute yaw, most of the world targets' rotation variance; the ``desk-cpu``
-        preset's since session 45. A latent policy's VAE must be trained on the same frame.
+        preset's frame. A latent policy's VAE must be trained on the same frame.
     latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2`` with
         sample prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
         over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,
@@ -119,7 +119,7 @@ class PolicyConfig:
         dependence on the step goes. Configs saved before the field existed load as "per-step".
         The ``desk-cpu`` preset uses "per-observation": with 8 noise draws, two desk hours of two
         training seeds solved 45 % and 44 % of CALVIN's 100 first subtasks against 34 % for
-        "per-step" with 4 (docs/desk-quality-log.md, sessions 24 and 26); ``3dda-calvin`` keeps 3DDA's.
+        "per-step" with 4 (docs/benchmarks.md, 'Desk quality'); ``3dda-calvin`` keeps 3DDA's.
     euler_convention: how a relative rotation target (a wrapped difference of CALVIN's Euler
         angles) becomes a rotation, for training targets and for reading plans back:
         "extrinsic-xyz" (pybullet's and CALVIN's own ``R = Rz Ry Rx``, as el3dd's geometry uses
@@ -301,8 +301,8 @@ PRESETS = {
         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
         num_branch_layers=1, fps_factor=4, proprio="pose", rotary_scale=300.0, layout="compact",
         position_bounds=DESK_REL_BOUNDS, euler_convention="extrinsic-xyz",
-        fps_update="per-observation",  # the desk's best hour over two training seeds (sessions 24, 26)
-        # the level hand: better than "relative" at three of four training seeds and on their mean (sessions 43-47)
+        fps_update="per-observation",  # the desk's best hour over two training seeds
+        # the level hand: better than "relative" at three of four training seeds and on their mean
         rotation_target="yaw-relative",
     ),
 }

@@ -5,6 +5,13 @@ and depth of the trained cameras, ``robot_obs``, and optionally ``cameras`` (int
 T_world_cam; without it CALVIN's fixed static camera and rigid gripper camera are used). It
 returns absolute poses: the relative prediction added back onto the current gripper, as 3DDA
 executes it. The instruction is embedded once and cached.
+
+``reset(instruction)`` and ``select_action(observation)`` drive a closed loop, one env step at a
+time: the policy plans, executes the plan's poses one per step (paced by ``plan_pace``, re-planning
+after ``replan_every`` of them) and keeps the poses it planned from for a policy that reads a pose
+history. ``el3dd evaluate`` runs its policies through these two methods
+(``el3dd_core.evaluation.agents.PolicyAgent``), so a user's loop executes a plan exactly as the
+evaluation does.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import torch.nn.functional as F
 from el3dd_core.data.dataset import lift_depth
 from el3dd_core.devices import resolve_device, to_device
 from el3dd_core.encoders.image import prepare_rgb
+from el3dd_core.evaluation.agents import AgentError, paced_indices, policy_folder
 from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_intrinsic_xyz, matrix_to_quat, sixd_to_matrix
 from el3dd_core.geometry.trajectory import gripper_state, plan_euler
 from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
@@ -34,33 +42,121 @@ class Policy:
     matching eager to ~1e-6; benchmarks.md). Worth it for long evaluations, not for one plan.
 
     ``device``: where the model runs (``el3dd_core.devices``; None keeps the model where it is). The
-    observation is processed on the CPU and moved; the noise is drawn on the CPU generator given."""
+    observation is processed on the CPU and moved; the noise is drawn on the CPU generator given.
+
+    How ``select_action`` executes plans (``el3dd evaluate``'s options of the same names):
+    ``inference_steps``: denoising steps per plan (None: the policy's own). ``candidates``: plans
+    sampled per planning step, the medoid executed. ``sampler``: None (the policy's own scheduler),
+    "ddpm", "ddim" or "ddim-zero". ``replan_every``: poses of a plan executed before planning again
+    (None: all of them). ``plan_pace``: metres per env step at which a plan's poses are executed
+    (None: one pose per step, as 3DDA; ``el3dd_core.evaluation.agents.paced_indices``)."""
 
     def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None, inference: str = "eager",
-                 device: str | None = None):
+                 device: str | None = None, *, inference_steps: int | None = None, candidates: int = 1,
+                 sampler: str | None = None, replan_every: int | None = None, plan_pace: float | None = None,
+                 path: str | Path | None = None):
+        from el3dd_core.diffusion.scheduler import SAMPLERS
+
         if inference not in INFERENCE_MODES:
             raise ValueError(f"inference must be one of {', '.join(INFERENCE_MODES)}, got {inference!r}")
+        if candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {candidates}")
+        if sampler is not None and sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
+        if sampler == "ddim-zero" and candidates > 1:
+            raise ValueError("sampler ddim-zero draws one deterministic plan per observation: candidates must be 1")
+        horizon = model.cfg.num_poses
+        if replan_every is not None and not 1 <= replan_every <= horizon:
+            raise ValueError(f"replan_every must be in 1..{horizon} (the policy plans {horizon} poses)")
+        if plan_pace is not None and not plan_pace > 0:
+            raise ValueError(f"plan_pace must be a positive distance per step in metres, got {plan_pace}")
         self.model = (model if device is None else model.to(resolve_device(device))).eval()
         if inference == "compiled":
             self.model.denoiser.forward = torch.compile(self.model.denoiser.forward, dynamic=False)
         self.inference = inference
         self.processor = processor
+        self.path = None if path is None else Path(path)
+        self.inference_steps, self.candidates, self.sampler = inference_steps, candidates, sampler
+        self.replan_every, self.plan_pace = replan_every or horizon, plan_pace
         self._encoder = text_encoder
         self._sbert = None
         self._text_cache: dict[str, tuple] = {}
+        self.plans = 0  # plans made since loading
+        self.last_plan: np.ndarray | None = None  # the latest plan's world xyz and gripper, (P, 4)
+        self.instruction: str | None = None
+        self.generator: torch.Generator | None = None
+        self.history: list[np.ndarray] = []
+        self.pending: list[tuple] = []
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, text_encoder=None, inference: str = "eager",
-                        device: str = "cpu") -> "Policy":
-        path = Path(path)
-        proc = path / "processor.json"
-        if not proc.exists():
-            raise CheckpointError(f"{path}: no processor.json (not a policy written by el3dd train-ldm)")
-        return cls(DiffuserActor.from_pretrained(path), json.loads(proc.read_text()), text_encoder, inference, device)
+    def from_pretrained(cls, path: str | Path, text_encoder=None, inference: str = "eager", device: str = "cpu",
+                        *, inference_steps: int | None = None, candidates: int = 1, sampler: str | None = None,
+                        replan_every: int | None = None, plan_pace: float | None = None) -> "Policy":
+        """``path``: a policy folder, or a ``train-ldm`` run folder: its EMA weights (``final_ema``) when
+        the run trained with them, else ``final`` (``el3dd_core.evaluation.agents.policy_folder``)."""
+        try:
+            path = policy_folder(path)
+        except AgentError as e:
+            raise CheckpointError(str(e)) from None
+        return cls(DiffuserActor.from_pretrained(path), json.loads((path / "processor.json").read_text()), text_encoder,
+                   inference, device, inference_steps=inference_steps, candidates=candidates, sampler=sampler,
+                   replan_every=replan_every, plan_pace=plan_pace, path=path)
 
     @property
     def cameras(self) -> tuple[str, ...]:
         return tuple(self.processor["cameras"])
+
+    @property
+    def image_shapes(self) -> dict[str, tuple[int, int]]:
+        """(height, width) of each trained camera's images (a processor without ``camera_shapes``: the desk's)."""
+        shapes = {c: (C.CAMERAS[c].height, C.CAMERAS[c].width) for c in self.cameras if c in C.CAMERAS}
+        shapes.update({c: s for c, s in self.processor.get("camera_shapes", {}).items() if c in self.cameras})
+        return {c: tuple(s) for c, s in shapes.items()}
+
+    # ----------------------------------------------------------------- closed loop
+    def reset(self, instruction: str, seed=None) -> None:
+        """Start a new instruction (CALVIN resets its policy for every subtask of a chain): drop the plan
+        under way and the pose history. ``seed`` (an int or a tuple of ints; None: fresh entropy) seeds
+        the sampling noise of this instruction's plans."""
+        self.instruction = instruction
+        self.generator = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+        self.pending = []
+        self.history = []  # robot_obs at this instruction's earlier plans (a policy with history > 1)
+
+    def select_action(self, observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> this env step's absolute action ``(xyz (3,), euler (3,), gripper (1,) in {-1, 1})``, as
+        calvin_env's ``env.step`` and the desk's take it.
+
+        ``observation``: the observation dict calvin_env's and the desk's ``reset``/``step`` return, or a
+        function of a tuple of camera names that returns one with those cameras rendered (called only
+        when the policy plans: ``el3dd evaluate`` renders no image between plans). Between plans the
+        observation is not read."""
+        if self.instruction is None:
+            raise RuntimeError("call reset(instruction) before select_action")
+        if not self.pending:
+            obs = observation(self.cameras) if callable(observation) else observation
+            self._check_images(obs)
+            out = self.predict(obs, self.instruction, self.generator, self.inference_steps,
+                               candidates=self.candidates, sampler=self.sampler, history=self.history)
+            robot_obs = np.asarray(obs["robot_obs"], dtype=np.float64)
+            self.history = (self.history + [robot_obs])[-max(1, self.model.cfg.history - 1):]
+            self.plans += 1
+            self.last_plan = np.concatenate([out["xyz"], out["gripper"][:, None]], axis=1)
+            n = self.replan_every
+            keep = paced_indices(robot_obs[:6], out["xyz"][:n], out["euler"][:n], self.plan_pace)
+            self.pending = [(out["xyz"][i].copy(), out["euler"][i].copy(), out["gripper"][i : i + 1].copy()) for i in keep]
+        return self.pending.pop(0)
+
+    def _check_images(self, obs: dict) -> None:
+        where = self.path if self.path is not None else "this policy"
+        for cam, shape in self.image_shapes.items():
+            try:
+                got = tuple(np.asarray(obs["rgb_obs"][f"rgb_{cam}"]).shape[:2])
+            except KeyError:
+                raise ValueError(f"{where}: the observation lacks the {cam} camera this policy was trained on") from None
+            if got != shape:
+                raise ValueError(f"{where}: trained on {cam} images of {shape[0]}x{shape[1]}, "
+                                 f"the simulator renders {got[0]}x{got[1]}")
 
     def _text(self, instruction: str):
         if instruction not in self._text_cache:

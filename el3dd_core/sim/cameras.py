@@ -1,4 +1,5 @@
-"""CALVIN's two cameras with pybullet's conventions (DESIGN §5), shared by the desk and preprocessing.
+"""CALVIN's two cameras with pybullet's conventions (calvin_env's ``conf/cameras``), shared by the desk
+and preprocessing.
 
 Conventions: vertical field of view, ``f = H / (2 tan(fov/2))``, principal point at the image
 centre, OpenGL camera frame (looks along -z, y up). ``T_world_cam`` maps camera-frame points to

@@ -1,7 +1,8 @@
 """CALVIN's task oracle (calvin_env's ``Tasks`` with the 34-task table) over ``Snapshot`` pairs.
 
 Each check compares the snapshot at subtask start with the snapshot now, with CALVIN's
-thresholds (DESIGN §6). Contacts are (uid, link) pairs of the other body.
+thresholds (mees/calvin: calvin_env's ``envs/tasks.py`` and ``conf/tasks/new_playtable_tasks.yaml``).
+Contacts are (uid, link) pairs of the other body.
 """
 
 from __future__ import annotations

@@ -285,9 +285,9 @@ def calvin_ordered(state: dict) -> dict:
     """``state`` with its keys in CALVIN's order (``STATE_VALUES``: led, lightbulb, slider, drawer, the
     three blocks, grasped). Why: CALVIN seeds a start state's block placement with a hash of
     ``str(state.values())``, which depends on the order of the dict's keys, and a state read back from
-    JSON written with sorted keys (as the chain cache was) would otherwise be placed differently: until
-    session 52 every evaluation that read its chains from the cache put the blocks of CALVIN's start
-    states on other spots, at other yaws, than CALVIN does."""
+    JSON written with sorted keys (as the chain cache is) would otherwise be placed differently: without
+    it, every evaluation that read its chains from the cache put the blocks of CALVIN's start states on
+    other spots, at other yaws, than CALVIN does."""
     if set(state) != set(STATE_VALUES):
         missing, extra = sorted(set(STATE_VALUES) - set(state)), sorted(set(state) - set(STATE_VALUES))
         raise ValueError(f"not a CALVIN symbolic state: missing keys {missing}, unknown keys {extra}")

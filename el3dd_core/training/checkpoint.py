@@ -27,7 +27,7 @@ def make_optimizer(params, lr: float, weight_decay: float, exempt: str = "none")
     (nickgkan/3d_diffuser_actor, ``main_trajectory_calvin.py:get_optimizer``).
 
     Why: on a desk-cpu policy (0.95M parameters, one thread) the default update took 13.5 ms of a
-    ~110 ms step and the fused one 2.3-4.7 ms (docs/desk-quality-log.md, session 16). The update is
+    ~110 ms step and the fused one 2.3-4.7 ms (docs/policy.md, 'Training'). The update is
     the same AdamW; its rounding differs from the unfused one's in the last bits, so a run resumed
     from a checkpoint written before (whose saved param groups say ``fused: None``) continues unfused,
     as it started."""

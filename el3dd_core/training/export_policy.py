@@ -5,7 +5,7 @@ Why: train-ldm writes a loadable policy only at the end of a run (``final``, and
 ``--ema``). An intermediate checkpoint, or a run stopped before its end, holds the same weights in
 ``RUN/checkpoints/step_N`` but not the processor (what turns an observation and a sentence into the
 model's inputs). Which checkpoint closes the loop best is a question a user asks (the last weights of a
-desk hour jump from one checkpoint to the next, docs/desk-quality-log.md, session 7), and it needs this.
+desk hour jump from one checkpoint to the next: docs/policy.md, 'Training'), and it needs this.
 
 The folder written is what train-ldm writes for ``final``/``final_ema``: ``config.json``,
 ``model.safetensors`` (the EMA's values in place of the trainable weights for ``--weights ema``),

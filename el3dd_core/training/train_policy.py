@@ -75,7 +75,7 @@ class TrainConfig:
         reads) get Gaussian noise whose expected norm is this fraction of the vector's own norm;
         0 = none (3DDA). Why: evaluation speaks one held-out sentence per task, and a policy that learnt
         its tasks from ten paraphrases each can plan somewhere else entirely for a sentence a little off
-        them (the desk's "grasp the handle and close the drawer": docs/desk-quality-log.md, session 48). The
+        them (the desk's "grasp the handle and close the drawer": docs/benchmarks.md, 'Desk quality'). The
         noise asks the same plan of every vector near a paraphrase. Drawn from its own stream of
         ``(seed, step)``, so the batches and diffusion noises are those of the same run without it.
     noise_draws: diffusion steps (and noises) per observation and training step, all denoised from
@@ -83,7 +83,7 @@ class TrainConfig:
         A step then costs the encoder once and the denoiser ``noise_draws`` times.
     compile: "eager" or "compiled": the training loss (forward and backward) through ``torch.compile``.
         Why: a desk-cpu step is hundreds of small kernels, and fusing them made a step 1.25-1.35x faster
-        on a 2-core CPU (docs/desk-quality-log.md, session 21). The first step compiles: about 4 minutes on a
+        on a 2-core CPU (docs/benchmarks.md, 'Desk quality'). The first step compiles: about 4 minutes on a
         2-core CPU with a cold cache, 10-20 s from inductor's on-disk cache; ``max_minutes`` counts it.
         The loss matches eager to float rounding, not bit for bit, so a run resumed in another mode
         continues on weights within rounding of the uninterrupted run's. With dropout (the ``3dda``
@@ -176,8 +176,8 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
 def unfinished_schedule(cfg: TrainConfig, step: int) -> str | None:
     """A one-line note when training stopped (by ``max_minutes``) at ``step`` before a cosine schedule
     reached 0, else None. Why: the cosine's horizon is ``steps``, not the clock, so a budgeted run with
-    too many steps ends at a rate the schedule never meant to stop at (docs/desk-quality-log.md, session 36:
-    with session 35's step count, a slower machine would have stopped at 2.8e-4 of a 1.2e-3 peak)."""
+    too many steps ends at a rate the schedule never meant to stop at (measured on the desk: with the desk
+    recipe's step count, a slower machine would have stopped at 2.8e-4 of a 1.2e-3 peak)."""
     if cfg.lr_schedule != "cosine" or step >= cfg.steps:
         return None
     return (f"the clock stopped the cosine schedule at step {step} of {cfg.steps}, at rate "
@@ -309,7 +309,7 @@ def train(data: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = Fa
     Under torchrun every process returns only once rank 0 has written the final weights, and a process
     group this call started is destroyed before it returns or raises. Why: a process that left with its
     gloo group alive while rank 0 was still saving could die at interpreter exit with SIGABRT (seen once in
-    CI, session 49), failing a run whose weights were fine."""
+    CI), failing a run whose weights were fine."""
     device = resolve_device(cfg.device)
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -457,7 +457,7 @@ def _train(data: Path, run: Path, cfg: TrainConfig, resume: bool, on_step: Calla
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     if cfg.compile == "compiled":  # validation and the saved policy use ``model`` itself, uncompiled
         if world > 1:  # one graph, the all-reduce after it: dynamo's per-bucket graph splitting made a
-            # compiled step of two CPU processes cost twice one process's (docs/desk-quality-log.md, session 30)
+            # compiled step of two CPU processes cost twice one process's (measured on the desk, 2 cores)
             from torch._dynamo import config as dynamo_config
 
             dynamo_config.optimize_ddp = False

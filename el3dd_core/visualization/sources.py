@@ -3,7 +3,7 @@
 Three sources: a preprocessed el3dd episode (``ann_*.h5``), a CALVIN npz split folder (real
 CALVIN or a ``collect`` output; ``episode`` picks the annotated segment), and a chain recorded by
 ``el3dd evaluate --record``. Frames are read lazily; camera geometry comes from the file when
-it has it, else from CALVIN's fixed static camera and rigid gripper camera (DESIGN §5).
+it has it, else from CALVIN's fixed static camera and rigid gripper camera (``sim/cameras.py``).
 """
 
 from __future__ import annotations
