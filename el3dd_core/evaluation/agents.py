@@ -16,6 +16,9 @@ from typing import Callable
 
 import numpy as np
 
+from el3dd_core.policy.folders import CheckpointError, policy_folder
+from el3dd_core.policy.pacing import RAD_PER_METRE, paced_indices  # noqa: F401  (the agents' pacing)
+
 REFERENCE_AGENTS = ("expert", "random", "zero")
 Observe = Callable[[tuple], dict]
 
@@ -84,31 +87,6 @@ def _as_option(message: str) -> str:
     return re.sub(rf"\b({'|'.join(_OPTIONS)})\b(?= must| ddim-zero)", lambda m: "--" + m[1].replace("_", "-"), message)
 
 
-RAD_PER_METRE = 0.06 / 0.012  # the desk expert's top speeds: 0.06 rad and 0.012 m per step
-
-
-def paced_indices(tcp: np.ndarray, xyz: np.ndarray, euler: np.ndarray, pace: float | None) -> list[int]:
-    """Which of a plan's P poses to execute, one per env step (``--plan-pace``).
-
-    None: all of them (3DDA). A pace in metres per step: as many evenly spaced poses, the last always
-    among them, as the plan's path needs at that speed (and at ``RAD_PER_METRE`` times it in rotation).
-    Why: a plan is P poses whether it spans 20 cm or 2 mm, so one pose per step spends P steps on a
-    plan to a keypose the demonstrations reached in one or two; on the desk, policies ran out of the
-    step budget creeping (docs/desk-quality-log.md).
-    """
-    n = len(xyz)
-    if pace is None or n == 0:
-        return list(range(n))
-    from scipy.spatial.transform import Rotation
-
-    pos = np.concatenate([tcp[None, :3], xyz], 0)
-    length = float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum())
-    rots = Rotation.from_euler("xyz", np.concatenate([tcp[None, 3:6], euler], 0))
-    angle = float((rots[1:] * rots[:-1].inv()).magnitude().sum())
-    k = int(min(n, max(1, np.ceil(length / pace), np.ceil(angle / (pace * RAD_PER_METRE)))))
-    return [int(round(i)) - 1 for i in np.linspace(n / k, n, k)]
-
-
 class ExpertAgent:
     """The privileged scripted expert (desk only): the upper bound of the protocol."""
 
@@ -158,43 +136,14 @@ class ZeroAgent:
         return np.array([0, 0, 0, 0, 0, 0, 1.0])
 
 
-def policy_folder(path: str | Path) -> Path:
-    """The policy folder ``path`` names: a folder holding processor.json + weights, or a ``train-ldm``
-    run folder, meaning its EMA weights (``final_ema``) when the run trained with an EMA, else ``final``.
-
-    A run trained with an EMA: ``final_ema`` holds a policy and the run's ``train_config.json`` (when it
-    has a readable one) gives a nonzero ``ema_decay``, so a ``final_ema`` left from an earlier run in the
-    folder is not taken for this run's weights."""
-    p = Path(path)
-    if not p.exists():
-        raise AgentError(f"{p}: no such file or folder")
-    if not (p / "processor.json").exists():
-        if (p / "final_ema" / "processor.json").exists() and _trained_with_ema(p):
-            p = p / "final_ema"
-        elif (p / "final" / "processor.json").exists():
-            p = p / "final"
-    if not (p / "processor.json").exists() or not (p / "model.safetensors").exists():
-        raise AgentError(f"{p}: holds no el3dd policy (expected model.safetensors, config.json and processor.json, "
-                         "as written by el3dd train-ldm)")
-    try:
-        json.loads((p / "processor.json").read_text())
-    except json.JSONDecodeError as e:
-        raise AgentError(f"{p / 'processor.json'}: not valid JSON ({e})") from None
-    return p
-
-
-def _trained_with_ema(run: Path) -> bool:
-    try:
-        return bool(json.loads((run / "train_config.json").read_text())["train"]["ema_decay"])
-    except (OSError, ValueError, KeyError, TypeError):  # no readable run config: final_ema says it
-        return True
-
-
 def resolve_policy_path(path: str | Path) -> Path:
     """``policy_folder`` for ``el3dd evaluate``'s policy argument, which may also name a reference agent."""
     if not Path(path).exists():
         raise AgentError(f"{path}: no such file or folder (give a policy folder or one of {', '.join(REFERENCE_AGENTS)})")
-    return policy_folder(path)
+    try:
+        return policy_folder(path)
+    except CheckpointError as e:
+        raise AgentError(str(e)) from None
 
 
 def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,

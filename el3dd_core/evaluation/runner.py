@@ -38,7 +38,7 @@ class EvalConfig:
     inference: "eager" or "compiled" (``torch.compile`` of the denoiser: ~30 s to compile per
         worker, then faster steps; results match eager to rounding).
     plan_pace: metres per env step at which a plan's poses are executed (None: one pose per step,
-        3DDA); see ``agents.paced_indices``.
+        3DDA); see ``policy.pacing.paced_indices``.
     sampler: the reverse diffusion process (None: the policy's own, DDPM; "ddpm", "ddim", or
         "ddim-zero": DDIM from zero noise, one deterministic plan per observation); see
         ``diffusion.scheduler.inference_scheduler``.

@@ -26,10 +26,11 @@ import torch.nn.functional as F
 from el3dd_core.data.dataset import lift_depth
 from el3dd_core.devices import resolve_device, to_device
 from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.evaluation.agents import AgentError, paced_indices, policy_folder
 from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_intrinsic_xyz, matrix_to_quat, sixd_to_matrix
 from el3dd_core.geometry.trajectory import gripper_state, plan_euler
+from el3dd_core.policy.folders import policy_folder
 from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
+from el3dd_core.policy.pacing import paced_indices
 from el3dd_core.sim import cameras as C
 
 
@@ -49,7 +50,7 @@ class Policy:
     sampled per planning step, the medoid executed. ``sampler``: None (the policy's own scheduler),
     "ddpm", "ddim" or "ddim-zero". ``replan_every``: poses of a plan executed before planning again
     (None: all of them). ``plan_pace``: metres per env step at which a plan's poses are executed
-    (None: one pose per step, as 3DDA; ``el3dd_core.evaluation.agents.paced_indices``)."""
+    (None: one pose per step, as 3DDA; ``el3dd_core.policy.pacing.paced_indices``)."""
 
     def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None, inference: str = "eager",
                  device: str | None = None, *, inference_steps: int | None = None, candidates: int = 1,
@@ -93,11 +94,8 @@ class Policy:
                         *, inference_steps: int | None = None, candidates: int = 1, sampler: str | None = None,
                         replan_every: int | None = None, plan_pace: float | None = None) -> "Policy":
         """``path``: a policy folder, or a ``train-ldm`` run folder: its EMA weights (``final_ema``) when
-        the run trained with them, else ``final`` (``el3dd_core.evaluation.agents.policy_folder``)."""
-        try:
-            path = policy_folder(path)
-        except AgentError as e:
-            raise CheckpointError(str(e)) from None
+        the run trained with them, else ``final`` (``el3dd_core.policy.folders.policy_folder``)."""
+        path = policy_folder(path)
         return cls(DiffuserActor.from_pretrained(path), json.loads((path / "processor.json").read_text()), text_encoder,
                    inference, device, inference_steps=inference_steps, candidates=candidates, sampler=sampler,
                    replan_every=replan_every, plan_pace=plan_pace, path=path)

@@ -19,12 +19,9 @@ from el3dd_core.diffusion.losses import dda_loss
 from el3dd_core.diffusion.scheduler import NoiseScheduler, inference_scheduler
 from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.policy.dda_denoiser import DDADenoiser
+from el3dd_core.policy.folders import CheckpointError
 from el3dd_core.policy.denoiser import TrajectoryDenoiser
 from el3dd_core.policy.scene_encoder import SceneEncoder
-
-
-class CheckpointError(ValueError):
-    """A checkpoint folder that cannot be loaded into this architecture; the message says why."""
 
 
 class DiffuserActor(nn.Module):
