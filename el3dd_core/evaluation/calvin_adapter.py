@@ -6,15 +6,17 @@ calvin_env is a git repository, not a package on the registry; a user installs i
 * builds the env from a CALVIN split's ``.hydra/merged_config.yaml`` (what CALVIN's own
   evaluation does) or from calvin_env's ``conf/config_data_collection.yaml``, dropping the
   tactile camera (it needs tacto and no policy here uses it);
-* steps physics without rendering and renders only the cameras a policy asks for;
+* steps physics without rendering (calvin_env's own reset and step render every camera) and renders
+  only the cameras a policy asks for, when it asks;
 * judges success with calvin_env's own task oracle (``conf/tasks/new_playtable_tasks.yaml``),
   so the number is CALVIN's number;
 * refuses, with one line, an install without its ``conf/`` or ``data/`` folder, a config of another
   scene than D (CALVIN's evaluation scene, whose start states ``CALVIN_SPOTS`` holds), and an oracle
   that does not know one of the 34 tasks (calvin_env's ``Tasks`` would answer "not done" for ever);
-* works around two calvin_env problems: its git-commit lookup fails outside a git clone, and
-  after ``close()`` its ``__del__`` disconnects again, which can kill a newer physics client
-  that reused the id.
+* works around three calvin_env problems: its git-commit lookup fails outside a git clone; it puts
+  the robot's pedestal into pybullet client 0, not its own (``_add_base_cylinder``); and after
+  ``close()`` its ``__del__`` disconnects again, which can kill a newer physics client that reused
+  the id.
 """
 
 from __future__ import annotations
@@ -139,6 +141,31 @@ def _load_config(calvin_config: str | None, root: Path):
     return cfg
 
 
+def calvin_action(action):
+    """An action as calvin_env's ``step`` takes it: relative 7-vectors pass; an absolute
+    ``((xyz), (euler), (g,))`` gets its gripper as a 1-element array (calvin_env wants a number)."""
+    if isinstance(action, tuple):
+        return np.asarray(action[0]), np.asarray(action[1]), np.asarray(action[2]).reshape(-1)[:1]
+    return action
+
+
+def _add_base_cylinder(robot) -> None:
+    """calvin_env's ``Robot.add_base_cylinder`` (the white pedestal under the arm, only seen, never touched),
+    created in the robot's own physics client. calvin_env's passes no client, so pybullet puts it in
+    client 0: where a process holds one env (CALVIN's evaluation) that is the env's own, but where it holds
+    several, the env in client 0 gets every pedestal and the others none, and their images differ."""
+    import pybullet as p
+
+    pos = robot.base_position.copy()
+    pos[2] /= 2
+    angle = p.getEulerFromQuaternion(robot.base_orientation)[2]
+    pos[0] -= np.cos(angle) * 0.05
+    pos[1] -= np.sin(angle) * 0.05
+    cylinder = p.createVisualShape(shapeType=p.GEOM_CYLINDER, rgbaColor=[1, 1, 1, 1], radius=0.13,
+                                   length=robot.base_position[2], visualFramePosition=pos, physicsClientId=robot.cid)
+    p.createMultiBody(baseVisualShapeIndex=cylinder, physicsClientId=robot.cid)
+
+
 class CalvinEvalEnv:
     name = "calvin"
     spots = CALVIN_SPOTS
@@ -149,8 +176,10 @@ class CalvinEvalEnv:
         from omegaconf import open_dict
 
         import calvin_env.envs.play_table_env as pte
+        import calvin_env.robot.robot as calvin_robot
 
         pte.get_git_commit_hash = lambda *_: "unknown"  # fails outside a git clone
+        calvin_robot.Robot.add_base_cylinder = _add_base_cylinder  # into the env's own physics client
         _check_root(root)
         cfg = _load_config(calvin_config, root)
         tasks_cfg = _load_tasks(root)
@@ -169,21 +198,32 @@ class CalvinEvalEnv:
         self.cameras = tuple(c.name for c in self.env.cameras)
         self._info = None
 
+    # calvin_env's reset() and step() end in get_obs(), which renders every camera (static and gripper:
+    # ~64 ms on a CPU against ~1.6 ms of physics a step, docs/benchmarks.md). reset and step below are
+    # those methods' physics without it; observe renders what it is asked for. Rendering reads the
+    # simulation and changes nothing in it, so what observe returns after any actions equals get_obs()
+    # after the same actions (tests/test_calvin_speed.py checks it bit for bit, with the oracle's decisions).
+
     def reset(self, robot_obs, scene_obs) -> None:
-        self.env.reset(robot_obs=np.asarray(robot_obs), scene_obs=np.asarray(scene_obs))
-        self._info = self.env.get_info()
+        e = self.env  # PlayTableSimEnv.reset without its get_obs()
+        e.scene.reset(np.asarray(scene_obs))
+        e.robot.reset(np.asarray(robot_obs))
+        e.p.stepSimulation(physicsClientId=e.cid)
+        self._info = e.get_info()
 
     def step(self, action) -> None:
-        if isinstance(action, tuple):  # absolute ((xyz), (euler), (g,)); calvin_env wants the gripper as a number
-            action = (np.asarray(action[0]), np.asarray(action[1]), np.asarray(action[2]).reshape(-1)[:1])
-        e = self.env
-        e.robot.apply_action(action)
+        e = self.env  # PlayTableSimEnv.step (not in VR) without its get_obs()
+        e.robot.apply_action(calvin_action(action))
         for _ in range(e.action_repeat):
             e.p.stepSimulation(physicsClientId=e.cid)
         e.scene.step()
         self._info = e.get_info()
 
     def observe(self, cameras: tuple[str, ...] = ()) -> dict:
+        """calvin_env's get_obs() with only ``cameras`` rendered (in calvin_env's camera order)."""
+        unknown = [c for c in cameras if c not in self.cameras]
+        if unknown:
+            raise EnvError(f"calvin_env has no camera {', '.join(map(repr, unknown))} (it has {', '.join(self.cameras)})")
         obs = {"rgb_obs": {}, "depth_obs": {}}
         for cam in self.env.cameras:
             if cam.name in cameras:

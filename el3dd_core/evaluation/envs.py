@@ -1,8 +1,10 @@
 """The simulator side of an evaluation: one small interface over the desk and calvin_env.
 
 An ``EvalEnv`` is stepped without rendering; images are rendered only when ``observe`` is asked
-for cameras, because rendering costs 25-50x a physics step (DESIGN §7) and a policy that
-executes a 19-pose plan looks only once per plan.
+for cameras, because rendering costs 25-50x a physics step (calvin_env: ~64 ms for its two cameras
+against ~1.6 ms of physics a step, docs/benchmarks.md) and a policy that executes a 19-pose plan
+looks only once per plan. ``observe(cameras)`` returns what the simulator's own full observation
+would hold at that moment, with only those cameras' images.
 """
 
 from __future__ import annotations
