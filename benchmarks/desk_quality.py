@@ -61,7 +61,7 @@ def eval_folder(work: Path, name: str, suffix: str, seed: int = 0) -> Path:
 def policy_row(folders: list[Path]) -> dict:
     """One policy's report row from its evaluations with seeds 0..K-1. With K > 1 its numbers are their means
     (what one 100-chain evaluation of this policy gives on average) and ``evaluations`` lists each; its
-    ``chain_successes`` stay seed 0's, which `desk_pair.py` pairs with other reports."""
+    ``chain_successes`` stay seed 0's, which `desk_stats.py pair` pairs with other reports."""
     rows = []
     for seed, folder in enumerate(folders):
         r = json.loads((folder / "results.json").read_text())

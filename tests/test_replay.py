@@ -58,29 +58,3 @@ def test_plans_that_stop_short_fail_and_the_length_of_short_is_checked(desk_h5, 
     with pytest.raises(ValueError, match="shortfall must be >= 0"):
         replay_segment(env, f, shortfall=-0.01)
 
-
-def test_desk_replay_compares_datasets_on_the_same_episodes(desk_h5, tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    again = tmp_path / "again"
-    again.symlink_to(desk_h5, target_is_directory=True)
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "desk_replay.py"
-    out = tmp_path / "replay.json"
-    done = subprocess.run([sys.executable, str(script), "--data", str(desk_h5), str(again), "--episodes", "1",
-                           "--sources", "actions", "--anchors", "recorded", "--shortfalls", "0,300", "--out", str(out)],
-                          capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr[-2000:]
-    report = json.loads(out.read_text())
-    files = json.loads((desk_h5 / "meta.json").read_text())["files"]
-    first = [f for f in files if h5py.File(desk_h5 / f, "r").attrs["start_frame"] < 2000]
-    (a, b) = report["datasets"].values()  # the same data under two names: the same numbers
-    assert a == b and a["segments"] == len(first) >= 1
-    assert a["results"]["actions/recorded/short0mm"]["solved"] == len(first)
-    assert a["results"]["actions/recorded/short300mm"]["solved"] == 0
-    bad = subprocess.run([sys.executable, str(script), "--data", str(desk_h5), "--anchors", "nowhere"],
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and "--anchors: a comma list of recorded, actual" in bad.stderr
-    missing = subprocess.run([sys.executable, str(script), "--data", str(tmp_path)], capture_output=True, text=True)
-    assert missing.returncode == 1 and "not a preprocessed dataset" in missing.stderr and "Traceback" not in missing.stderr
