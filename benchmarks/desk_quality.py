@@ -15,7 +15,7 @@ with the same `--work` adds the other, since finished runs and evaluations are r
 side by side on a 2-core machine; mind the memory: each trainer process holds about 3.5-5 GB beside its
 `--memory-cache-gb`.
 
-    python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out benchmarks/results/desk_quality.json
+    python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out desk_quality.json
 """
 
 from __future__ import annotations

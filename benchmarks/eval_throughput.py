@@ -6,7 +6,7 @@ Without --policy a desk-cpu policy with random weights is written to a temporary
 inference cost does not depend on the weights, and since such a policy fails every first
 subtask each chain runs the full step budget, so chains/hour here is the slowest case.
 
-    python benchmarks/eval_throughput.py --chains 4 --repeats 3 --out benchmarks/results/eval_throughput.json
+    python benchmarks/eval_throughput.py --chains 4 --repeats 3 --out eval_throughput.json
 """
 
 from __future__ import annotations

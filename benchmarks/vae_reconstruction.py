@@ -1,7 +1,7 @@
 """Trajectory-VAE reconstruction on held-out desk episodes: position (mm), rotation (deg) and
 gripper-state accuracy of mean-latent reconstructions. Targets: <= 5 mm, <= 3 deg, >= 99 %.
 
-    python benchmarks/vae_reconstruction.py --data data/desk-h5 --out benchmarks/results/vae_reconstruction.json
+    python benchmarks/vae_reconstruction.py --data data/desk-h5 --out vae_reconstruction.json
     python benchmarks/vae_reconstruction.py --episodes 30      # collects and preprocesses a desk dataset first
 """
 
