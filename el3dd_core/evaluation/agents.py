@@ -9,7 +9,6 @@ images only when it plans, and executes its plan (absolute poses, gripper +-1) f
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from typing import Callable

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from el3dd_core.evaluation.envs import EnvError
+from el3dd_core.evaluation.env_base import EnvError
 from el3dd_core.tasks.symbolic import CALVIN_SPOTS
 
 INSTALL_HINT = ("calvin_env is not installed: clone https://github.com/mees/calvin_env, then "

@@ -9,35 +9,11 @@ would hold at that moment, with only those cameras' images.
 
 from __future__ import annotations
 
-from typing import Protocol
+from el3dd_core.evaluation.env_base import EnvError, EvalEnv
 
-import numpy as np
-
-from el3dd_core.tasks.symbolic import SceneSpots
+__all__ = ["ENV_NAMES", "DeskEvalEnv", "EnvError", "EvalEnv", "make_env"]
 
 ENV_NAMES = ("desk", "calvin")
-
-
-class EnvError(ValueError):
-    """The requested simulator cannot be built (unknown name, not installed, bad config)."""
-
-
-class EvalEnv(Protocol):
-    name: str
-    spots: SceneSpots
-    cameras: tuple[str, ...]
-
-    def reset(self, robot_obs: np.ndarray, scene_obs: np.ndarray) -> None: ...
-
-    def step(self, action) -> None: ...
-
-    def observe(self, cameras: tuple[str, ...] = ()) -> dict: ...
-
-    def task_state(self): ...
-
-    def completed(self, start, task: str) -> bool: ...
-
-    def close(self) -> None: ...
 
 
 class DeskEvalEnv:

@@ -29,7 +29,7 @@ from el3dd_core.encoders.image import prepare_rgb
 from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_intrinsic_xyz, matrix_to_quat, sixd_to_matrix
 from el3dd_core.geometry.trajectory import gripper_state, plan_euler
 from el3dd_core.policy.folders import policy_folder
-from el3dd_core.policy.modeling import CheckpointError, DiffuserActor
+from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.policy.pacing import paced_indices
 from el3dd_core.sim import cameras as C
 

@@ -1,36 +1,16 @@
-"""A simulator-independent state snapshot: what CALVIN's task oracle reads, in plain data.
+"""The desk's state as a ``Snapshot`` (``tasks.state``): read from its pybullet world for the oracle.
 
-Contacts are sets of ``(body_uid, link_index)`` of the *other* body. The same structure is built
-from the desk and (by the calvin adapter) from calvin_env's info dict, so one oracle serves both.
+Contacts are sets of ``(body_uid, link_index)`` of the *other* body.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import pybullet as pb
 
+from el3dd_core.tasks.state import BlockState, Snapshot
 
-@dataclass
-class BlockState:
-    uid: int
-    pos: np.ndarray
-    quat_xyzw: np.ndarray
-    lin_vel: np.ndarray
-    ang_vel: np.ndarray
-    contacts: set = field(default_factory=set)
-
-
-@dataclass
-class Snapshot:
-    robot_uid: int
-    robot_contacts: set  # (uid, link) the robot touches, itself excluded
-    table_uid: int
-    table_links: dict  # "base_link" | "plank_link" | "drawer_link" -> link index
-    blocks: dict  # "red" | "blue" | "pink" -> BlockState
-    joints: dict  # "slider" | "drawer" | "button" | "switch" -> joint value
-    lights: dict  # "led" | "lightbulb" -> 0/1
+__all__ = ["BlockState", "Snapshot", "take_snapshot"]
 
 
 def _contacts(client: int, uid: int) -> set:

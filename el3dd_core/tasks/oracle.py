@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from el3dd_core.sim.snapshot import Snapshot
+from el3dd_core.tasks.state import Snapshot
 from el3dd_core.tasks.symbolic import TASK_NAMES
 
 COLORS = ("red", "blue", "pink")

@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from el3dd_core.policy.configuration import DESK_REL_BOUNDS
+from el3dd_core.geometry.bounds import DESK_REL_BOUNDS
 
 
 @dataclass
