@@ -29,7 +29,7 @@ from el3dd_core.policy.modeling import DiffuserActor
 from el3dd_core.training.checkpoint import load_optimizer, make_optimizer, resume_point, save_checkpoint
 
 if TYPE_CHECKING:
-    from el3dd_core.training.train_policy import TrainConfig
+    from el3dd_core.training.config import TrainConfig
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
