@@ -213,7 +213,8 @@ def train_ldm(
                                      help="What the patch backbone embeds per token: rgb (its pixels) or rgb-xyz (also each "
                                           "pixel's world point relative to the token's); default: the preset's."),
     fps_factor: int = typer.Option(None, "--fps-factor",
-                                   help="Farthest point sampling keeps ceil(tokens / this); default: the preset's."),
+                                   help="Farthest point sampling keeps tokens / this (3dda layout: rounded down, "
+                                        "as 3DDA; compact: up); default: the preset's."),
     rotary_scale: float = typer.Option(None, "--rotary-scale",
                                        help="Multiply the 3D rotary frequencies by this (3DDA: 1); default: the preset's."),
     value_position: str = typer.Option(None, "--value-position",
