@@ -54,7 +54,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--peak-gflops", type=float, default=300.0, help="measured fp32 matmul peak "
-                    "(torch, 2 threads: about 300 GFLOP/s on a 2-core Xeon)")
+                    "(torch, 2 threads: about 300 GFLOP/s on 2 cores with AVX-512)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 def machine() -> dict:
-    """What a report's timings were measured on. Machines of the same nominal type differ (a Xeon without
+    """What a report's timings were measured on. Machines of the same nominal type differ (a CPU without
     AMX trained the desk policy at a third of the steps per minute of one with AMX), so every report
     says which CPU it ran on."""
     info = {"cpu": platform.processor() or platform.machine(), "logical_cpus": os.cpu_count()}

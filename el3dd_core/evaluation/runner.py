@@ -138,7 +138,7 @@ class EvalConfig:
 
 
 def cached_chains(n: int) -> list[tuple[dict, tuple]]:
-    """CALVIN's chains (46 s to draw 1000 on a Zen 1 core), kept in ~/.cache/el3dd after the first time.
+    """CALVIN's chains (46 s to draw 1000 on one CPU core), kept in ~/.cache/el3dd after the first time.
     The cache's JSON has sorted keys; its states come back in CALVIN's key order (``calvin_ordered``), so
     that a chain's record is the same whether its chains were drawn or read."""
     from el3dd_core.tasks.symbolic import calvin_ordered, evaluation_chains
