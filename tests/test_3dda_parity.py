@@ -113,7 +113,7 @@ def test_one_denoising_call_matches_3dda(case, i):
 
 @pytest.mark.parametrize("i", [0, 1])
 def test_the_25_sampling_steps_match_3dda_under_its_recorded_noise(case, i):
-    from el3dd_core.geometry.rotations import sixd_to_matrix
+    from el3dd_core.geometry.rotations import quat_to_matrix, sixd_to_matrix
     from el3dd_core.policy.modeling import repeat_batch
 
     model, out = case["model"], case["out"]
@@ -132,25 +132,18 @@ def test_the_25_sampling_steps_match_3dda_under_its_recorded_noise(case, i):
     ref = out[p + "infer.trajectory"]  # relative xyz, wxyz quaternion, open probability
     _close(plan["xyz"], ref[..., :3], 1e-5, "final plan, metres")
     _close(plan["open"], ref[..., 7], 1e-5, "final openness")
-    w, x, y, z = ref[..., 3:7].unbind(-1)
-    ref_m = torch.stack([torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-                         torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-                         torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+    ref_m = torch.from_numpy(quat_to_matrix(ref[..., [4, 5, 6, 3]].double().numpy()))  # wxyz -> xyzw
     _close(sixd_to_matrix(plan["rotation_6d"]), ref_m, 1e-5, "final rotations")
 
 
 @pytest.mark.parametrize("i", [0, 1])
 def test_the_training_loss_matches_3dda(case, i):
-    from el3dd_core.geometry.rotations import matrix_to_6d
+    from el3dd_core.geometry.rotations import matrix_to_6d, quat_to_matrix
 
     model, out, inputs = case["model"], case["out"], case["inputs"]
     p = f"b1_sample{i}."
     gt = inputs["gt_trajectory"][i:i + 1]
-    q = torch.nn.functional.normalize(gt[..., 3:7], dim=-1)
-    w, x, y, z = q.unbind(-1)
-    m = torch.stack([torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-                     torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-                     torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+    m = torch.from_numpy(quat_to_matrix(gt[..., [4, 5, 6, 3]].double().numpy())).float()  # wxyz -> xyzw
     grip = inputs["curr_gripper"][i:i + 1]
     state = torch.zeros(1, grip.shape[1], 10)
     state[..., :3] = grip[..., :3]

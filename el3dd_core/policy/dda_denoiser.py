@@ -27,9 +27,8 @@ from torch import nn
 
 from el3dd_core.policy.configuration import PolicyConfig
 from el3dd_core.policy.dda_layers import CrossAttentionStack, ParallelCrossAttention, SelfCrossAttentionStack
+from el3dd_core.policy.denoiser import GRIPPER_STATE_SIZES
 from el3dd_core.policy.layers import RotaryPositionEncoding3D, farthest_point_sampling, sinusoidal_embedding
-
-GRIPPER_STATE_SIZES = {"pose": 10, "pose-width": 11}
 
 
 class SinusoidalEmbedding(nn.Module):

@@ -2,8 +2,9 @@
 
 Each block computes what the block of the same name in 3DDA's code (nickgkan/3d_diffuser_actor,
 ``diffuser_actor/utils/layers.py`` and ``multihead_custom_attention.py``) computes, and its
-parameters carry the same names (``in_proj_weight``, ``adaln.modulation.1``, ``norm_122``, ...), so
-that a 3DDA checkpoint maps onto this model one to one (``policy/import_3dda.py``). The
+parameters carry the same names (``in_proj_weight``, ``norm_122``, ...; AdaLN is ``layers.AdaLN``, whose
+``proj`` is 3DDA's ``modulation``), so that a 3DDA checkpoint maps onto this model one to one
+(``policy/import_3dda.py``). The
 conformance tests compare them against 3DDA's recorded outputs (``tests/test_3dda_parity.py``).
 
 What 3DDA does, and ``layers.py``'s compact blocks do differently:
@@ -22,21 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from el3dd_core.policy.layers import apply_rotary
-
-
-class AdaLN(nn.Module):
-    """x (B, N, C) * (1 + scale) + shift, (scale, shift) = Linear(SiLU(signal)); zero-initialised."""
-
-    def __init__(self, dim: int):
-        super().__init__()
-        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
-        nn.init.zeros_(self.modulation[1].weight)
-        nn.init.zeros_(self.modulation[1].bias)
-
-    def forward(self, x: torch.Tensor, signal: torch.Tensor) -> torch.Tensor:
-        scale, shift = self.modulation(signal).unsqueeze(1).chunk(2, dim=-1)
-        return x * (1 + scale) + shift
+from el3dd_core.policy.layers import AdaLN, apply_rotary
 
 
 class MultiheadAttention(nn.Module):

@@ -91,8 +91,9 @@ def el3dd_key(key: str) -> str | None:
         return None
     for pattern, repl in RENAMES:
         if re.match(pattern, key):
-            return re.sub(pattern, repl, key, count=1)
-    return key
+            key = re.sub(pattern, repl, key, count=1)
+            break
+    return key.replace(".adaln.modulation.", ".adaln.proj.")  # el3dd's AdaLN (layers.AdaLN) names it proj
 
 
 def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
