@@ -1,5 +1,6 @@
-"""Desk quality: an EL3DD desk-cpu policy (latent diffusion + sbert) and the 3DDA action-space
-baseline, trained on the same data for the same wall-clock budget, evaluated on CALVIN-protocol
+"""Desk quality: an EL3DD policy (latent diffusion + sbert) and the 3DDA action-space baseline, both
+with the desk-cpu recipe (``el3dd_core.recipes``; ``--set`` tries a lever against it), trained on the
+same data for the same wall-clock budget, evaluated on CALVIN-protocol
 chains with held-out instructions (`--eval-instructions`: CALVIN's validation sentences by default, as
 `el3dd evaluate`); the scripted expert and a random policy as bounds.
 Targets: EL3DD trained <= 60 min on 2 cores: success@1 >= 60 %, avg len >= 1.5 over 100 chains.
@@ -15,7 +16,7 @@ with the same `--work` adds the other, since finished runs and evaluations are r
 side by side on a 2-core machine; mind the memory: each trainer process holds about 3.5-5 GB beside its
 `--memory-cache-gb`.
 
-    python benchmarks/desk_quality.py --data data/desk-h5 --minutes 60 --chains 100 --out desk_quality.json
+    python benchmarks/desk_quality.py --data data/desk-h5 --chains 100 --out desk_quality.json
 """
 
 from __future__ import annotations
@@ -29,10 +30,11 @@ import time
 from pathlib import Path
 
 from el3dd_core.diffusion.scheduler import SAMPLERS
-from el3dd_core.geometry.trajectory import ROTATION_TARGETS
-from el3dd_core.policy.configuration import FPS_UPDATES, PATCH_INPUTS, PROPRIOS, preset
-from el3dd_core.training.train_policy import COMPILE_MODES
+from el3dd_core.policy.pacing import parse_plan_pace
+from el3dd_core.recipes import collect_overrides, recipe, train_ldm_configs, train_vae_configs
 from report import emit
+
+RECIPE = "desk-cpu"
 
 
 def _run_all(cmds: list[list[str]], env: dict) -> None:
@@ -86,55 +88,48 @@ def launcher(processes: int) -> list[str]:
 
 
 def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list[str]:
-    """The train-ldm command of policy ``name`` ("el3dd" or "baseline") under ``args.work``; resumes
-    a run that has started."""
+    """The train-ldm command of policy ``name`` ("el3dd" or "baseline") under ``args.work``: the
+    desk-cpu recipe, with only the budget, the seed and ``--set`` overrides given; resumes a run that has
+    started."""
     w = args.work
     extra = ["--vae", str(w / "vae"), "--components", "sbert"] if name == "el3dd" else []
     resume = ["--resume"] if (w / name / "train_config.json").exists() else []
-    return (el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", "desk-cpu",
-                     "--steps", str(args.steps), "--max-minutes", str(args.minutes), "--val-every", "1000",
-                     "--checkpoint-every", "500", "--ema", str(args.ema), "--lr", str(args.lr),
-                     "--batch-size", str(args.batch_size), "--memory-cache-gb", str(args.memory_cache_gb),
-                     "--lr-schedule", args.lr_schedule, "--warmup-steps", str(args.warmup_steps),
-                     "--observations", args.observations, "--instructions", args.instructions,
-                     "--noise-draws", str(args.noise_draws), "--instruction-noise", str(args.instruction_noise),
-                     "--compile", args.compile, "--seed", str(args.train_seed), "--augment", args.augment]
-            + (["--backbone", args.backbone] if args.backbone else [])
-            + (["--value-position", args.value_position] if args.value_position else [])
-            + (["--fps-update", args.fps_update] if args.fps_update else [])
-            + (["--proprio", args.proprio] if args.proprio else [])
-            + (["--token-stride", str(args.token_stride)] if args.token_stride else [])
-            + (["--fps-factor", str(args.fps_factor)] if args.fps_factor else [])
-            + (["--patch-inputs", args.patch_inputs] if args.patch_inputs else [])
-            + (["--rotation-target", args.rotation_target] if args.rotation_target else [])
-            + extra + resume)
+    budget = (["--max-minutes", str(args.minutes)] if args.minutes is not None else []) + \
+             (["--steps", str(args.steps)] if args.steps is not None else []) + \
+             (["--batch-size", str(args.batch_size)] if args.batch_size is not None else [])
+    sets = [a for item in args.set for a in ("--set", item)]
+    return (el3dd + ["train-ldm", str(args.data), "--out", str(w / name), "--preset", RECIPE, "--seed", str(args.train_seed)]
+            + budget + sets + extra + resume)
+
+
+def trained_config(run: Path) -> dict:
+    """What a run trained with, as it saved it: its training options and its policy's config."""
+    train = json.loads((run / "train_config.json").read_text())["train"]
+    policy = json.loads((run / "final" / "config.json").read_text())
+    policy.pop("architecture", None)
+    policy.pop("vae", None)
+    return {"training": train, "policy": policy}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
     ap.add_argument("--work", type=Path, default=Path("runs/desk_quality"), help="Runs and evaluations (resumable).")
-    ap.add_argument("--minutes", type=float, default=60.0, help="Training budget of each policy.")
+    ap.add_argument("--minutes", type=float, default=None, help="Training budget of each policy (default: the recipe's, 60).")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="Step count of each policy (default: the recipe's horizon; the clock stops it first).")
+    ap.add_argument("--batch-size", type=int, default=None, help="Global batch of each policy (default: the recipe's, 16).")
     ap.add_argument("--chains", type=int, default=100)
     ap.add_argument("--bound-chains", type=int, default=None, help="Chains for the expert/random bounds (default: --chains).")
-    ap.add_argument("--ema", type=float, default=0.999,
-                    help="EMA decay of the weights; the EMA weights (RUN/final_ema) are evaluated. 0: the last weights "
-                         "are evaluated.")
-    ap.add_argument("--steps", type=int, default=1_000_000,
-                    help="Step count of each policy (the clock stops it first unless it fits --minutes); the horizon "
-                         "of a cosine schedule.")
-    ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--train-seed", type=int, default=0,
                     help="train-ldm --seed of both policies (initial weights, batch order, noises); the evaluation's "
                          "seeds stay CALVIN's, so two seeds of one recipe are paired on the same chains. Why: whole "
                          "tasks are learnt or not from one hour to the next, so a recipe needs two seeds.")
-    ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
-    ap.add_argument("--warmup-steps", type=int, default=0)
-    ap.add_argument("--observations", default="keyposes", choices=("keyposes", "frames", "mixed"),
-                    help="Training samples of both policies (train-ldm --observations).")
-    ap.add_argument("--memory-cache-gb", type=float, default=0.0,
-                    help="RAM per training process for its read training samples (train-ldm --memory-cache-gb; speed only).")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="train-ldm --set of both policies (e.g. lr=1e-3, policy.proprio=pose-width): a lever to try "
+                         "against the recipe; the report records what each run trained with.")
+    ap.add_argument("--vae-set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="train-vae --set of the VAE when --work has none yet (e.g. observations=keyposes).")
     ap.add_argument("--candidates", type=int, default=1,
                     help="Plans sampled per planning step, the medoid executed (el3dd evaluate --candidates); the "
                          "policies' evaluations then go to WORK/eval-NAME-kK, so a second call evaluates the same runs.")
@@ -142,46 +137,16 @@ def main() -> None:
                     help="Evaluate each policy this many times, with el3dd evaluate --seed 0..K-1 (its sampling noise) on "
                          "the same chains; the report's numbers are their means, each is listed. Why: one evaluation "
                          "of a policy varied by about 0.2 avg len with the last bits of its arithmetic.")
-    ap.add_argument("--plan-pace", type=float, default=None,
-                    help="Both policies' plans executed at this many metres per env step (el3dd evaluate --plan-pace; "
-                         "default: one pose per step, as 3DDA); their evaluations then go to WORK/eval-NAME-pM.")
+    ap.add_argument("--plan-pace", default="policy",
+                    help="el3dd evaluate --plan-pace of both policies (default: policy, the recipe's 0.012); another "
+                         "value's evaluations go to WORK/eval-NAME-pM.")
     ap.add_argument("--sampler", default=None, choices=SAMPLERS,
                     help="Both policies' reverse process at evaluation (el3dd evaluate --sampler; default: their own, "
                          "DDPM); their evaluations then go to WORK/eval-NAME-SAMPLER.")
-    ap.add_argument("--backbone", default=None, choices=("cnn", "patch"),
-                    help="Image backbone of both policies (train-ldm --backbone); default: desk-cpu's.")
-    ap.add_argument("--value-position", default=None, choices=("none", "relative"),
-                    help="Both policies' value_position (default: the desk-cpu preset's).")
-    ap.add_argument("--fps-update", default=None, choices=FPS_UPDATES,
-                    help="Both policies' fps_update (train-ldm --fps-update; default: the desk-cpu preset's).")
-    ap.add_argument("--rotation-target", default=None, choices=ROTATION_TARGETS,
-                    help="Both policies' rotation_target (train-ldm --rotation-target; the VAE of a fresh --work is trained "
-                         "with the same; default: the desk-cpu preset's).")
-    ap.add_argument("--proprio", default=None, choices=PROPRIOS,
-                    help="Both policies' gripper input (train-ldm --proprio; default: the desk-cpu preset's).")
-    ap.add_argument("--token-stride", type=int, default=None, choices=(4, 8),
-                    help="Both policies' pixels per scene token (train-ldm --token-stride; default: the desk-cpu preset's).")
-    ap.add_argument("--patch-inputs", default=None, choices=PATCH_INPUTS,
-                    help="Both policies' patch_inputs (train-ldm --patch-inputs; default: the desk-cpu preset's).")
-    ap.add_argument("--fps-factor", type=int, default=None,
-                    help="Both policies' farthest-point-sampling factor (train-ldm --fps-factor; default: the desk-cpu preset's).")
-    ap.add_argument("--vae-observations", default=None, choices=("keyposes", "frames", "mixed"),
-                    help="The trajectories the VAE is trained on when --work has none yet (default: --observations; "
-                         "keyposes: as the earliest desk runs were trained).")
-    ap.add_argument("--instructions", default="recorded", choices=("recorded", "paraphrases"),
-                    help="train-ldm --instructions of both policies (paraphrases: any training sentence of the task).")
     ap.add_argument("--eval-instructions", default="calvin", choices=("calvin", "desk"),
                     help="el3dd evaluate --instructions of every evaluation: calvin (CALVIN's validation sentences) or "
                          "desk (el3dd's held-out desk sentences, what older versions told every evaluation); "
                          "calvin evaluations go to WORK/eval-NAME-calvin, desk ones to WORK/eval-NAME, no suffix.")
-    ap.add_argument("--instruction-noise", type=float, default=0.0,
-                    help="train-ldm --instruction-noise of both policies (noise on the instruction vectors, relative norm).")
-    ap.add_argument("--noise-draws", type=int, default=1,
-                    help="train-ldm --noise-draws of both policies (diffusion steps per observation and step).")
-    ap.add_argument("--augment", default="none", choices=("none", "rescale"),
-                    help="train-ldm --augment of both policies (rescale: 3DDA's joint rescale of images and points).")
-    ap.add_argument("--compile", default="eager", choices=COMPILE_MODES,
-                    help="train-ldm --compile of both policies (torch.compile of the training step).")
     ap.add_argument("--training", default="together", choices=("together", "in-turn"),
                     help="together: both policies at once, one thread each; in-turn: each alone on two threads, "
                          "one after the other (twice the wall-clock time, each policy the whole machine).")
@@ -189,7 +154,7 @@ def main() -> None:
                     help="Threads of each training run (default: 1 with --training together, 2 in turn); 1 lets two "
                          "benchmarks with different --work train side by side on a 2-core machine.")
     ap.add_argument("--processes", type=int, default=1,
-                    help="Training processes of each policy (torchrun data parallel, gloo; --batch-size is the global batch).")
+                    help="Training processes of each policy (torchrun data parallel, gloo; the batch is the global batch).")
     ap.add_argument("--policies", default="el3dd,baseline",
                     help="Comma-separated policies to train and evaluate (el3dd, baseline).")
     ap.add_argument("--bounds", default="run", choices=("run", "skip"),
@@ -204,8 +169,15 @@ def main() -> None:
         ap.error(f"--evaluations {args.evaluations}: give 1 or more")
     if args.threads is not None and args.threads < 1:
         ap.error(f"--threads {args.threads}: give 1 or more")
-    if args.processes < 1 or args.batch_size % args.processes:
-        ap.error(f"--processes {args.processes}: give 1 or more that divide --batch-size {args.batch_size}")
+    batch = args.batch_size or recipe(RECIPE).training["batch_size"]
+    if args.processes < 1 or batch % args.processes:
+        ap.error(f"--processes {args.processes}: give 1 or more that divide the batch {batch}")
+    try:  # the overrides and the pace, checked before anything trains
+        train_ldm_configs(RECIPE, overrides=collect_overrides(args.set))
+        train_vae_configs(RECIPE, collect_overrides(args.vae_set))
+        pace = parse_plan_pace(args.plan_pace)
+    except ValueError as e:
+        ap.error(str(e))
     el3dd = launcher(1)
     trainer = launcher(args.processes)
     w = args.work
@@ -213,9 +185,9 @@ def main() -> None:
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     t0 = time.time()
     if not (w / "vae" / "final" / "metrics.json").exists():
-        vae_obs = args.vae_observations or args.observations
-        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--observations", vae_obs,
-                           "--rotation-target", args.rotation_target or preset("desk-cpu").rotation_target]], dict(os.environ))
+        resume = ["--resume"] if (w / "vae" / "train_config.json").exists() else []
+        _run_all([el3dd + ["train-vae", str(args.data), "--out", str(w / "vae"), "--preset", RECIPE]
+                  + [a for item in args.vae_set for a in ("--set", item)] + resume], dict(os.environ))
     train = [train_command(args, name, trainer) for name in ("el3dd", "baseline")
              if name in names and not (w / name / "final" / "model.safetensors").exists()]
     if args.training == "together":
@@ -225,18 +197,15 @@ def main() -> None:
             _run_all([cmd], env)
     trained = time.time()
     told = "-calvin" if args.eval_instructions == "calvin" else ""  # desk: the folders of reports from before the option
-    suffix = ((f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace:g}" if args.plan_pace else "")
+    suffix = ((f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace}" if pace != "policy" else "")
               + (f"-{args.sampler}" if args.sampler else "") + told)
-    pace = ((["--plan-pace", str(args.plan_pace)] if args.plan_pace else []) + (["--sampler", args.sampler] if args.sampler else [])
-            + ["--instructions", args.eval_instructions])
+    options = (["--plan-pace", args.plan_pace] + (["--sampler", args.sampler] if args.sampler else [])
+               + ["--instructions", args.eval_instructions])
     for name in names:  # one after the other, two workers each
-        policy = w / name / ("final_ema" if args.ema else "final")
-        if not policy.exists():
-            raise SystemExit(f"{policy}: missing; {w / name} was trained with another --ema (use a fresh --work)")
         for seed in range(args.evaluations):
-            _run_all([el3dd + ["evaluate", str(policy), "--chains", str(args.chains), "--workers", "2",
+            _run_all([el3dd + ["evaluate", str(w / name), "--chains", str(args.chains), "--workers", "2",
                                "--candidates", str(args.candidates), "--seed", str(seed),
-                               "--out", str(eval_folder(w, name, suffix, seed))] + pace],
+                               "--out", str(eval_folder(w, name, suffix, seed))] + options],
                      dict(os.environ))
     bounds = args.bound_chains or args.chains
     refs = ["expert", "random"] if args.bounds == "run" else []
@@ -244,22 +213,16 @@ def main() -> None:
         _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--instructions", args.eval_instructions,
                            "--out", str(w / f"eval-{ref}{told}")]],
                  dict(os.environ))
-    report = {"benchmark": "desk_quality", "data": str(args.data), "train_minutes_each": args.minutes,
-              "training": args.training, "threads_each": threads, "processes_each": args.processes, "ema_decay": args.ema, "steps": args.steps, "batch_size": args.batch_size,
-              "train_seed": args.train_seed,
-              "memory_cache_gb": args.memory_cache_gb, "lr": args.lr, "observations": args.observations,
-              "instructions": args.instructions, "eval_instructions": args.eval_instructions,
-              "noise_draws": args.noise_draws, "instruction_noise": args.instruction_noise,
-              "compile": args.compile, "augment": args.augment,
-              "lr_schedule": args.lr_schedule, "warmup_steps": args.warmup_steps,
-              "candidates": args.candidates, "plan_pace": args.plan_pace, "sampler": args.sampler, "backbone": args.backbone or preset("desk-cpu").backbone,
-              "value_position": args.value_position or preset("desk-cpu").value_position,
-              "fps_update": args.fps_update or preset("desk-cpu").fps_update,
-              "proprio": args.proprio or preset("desk-cpu").proprio,
-              "rotation_target": args.rotation_target or preset("desk-cpu").rotation_target,
-              "token_stride": args.token_stride or preset("desk-cpu").token_stride,
-              "fps_factor": args.fps_factor or preset("desk-cpu").fps_factor,
-              "patch_inputs": args.patch_inputs or preset("desk-cpu").patch_inputs,
+    runs = {name: trained_config(w / name) for name in names}
+    first = runs[names[0]]["training"]
+    report = {"benchmark": "desk_quality", "data": str(args.data), "recipe": RECIPE, "sets": args.set,
+              "vae_sets": args.vae_set, "training": args.training, "threads_each": threads, "processes_each": args.processes,
+              "train_minutes_each": first.get("max_minutes"), "train_seed": args.train_seed,
+              # the levers the desk tables compare, as the runs saved them (desk_stats.py seeds reads these)
+              **{k: first.get(k) for k in ("lr", "batch_size", "ema_decay", "observations", "instructions", "noise_draws",
+                                           "instruction_noise", "augment", "lr_schedule", "warmup_steps", "compile")},
+              "eval_instructions": args.eval_instructions, "candidates": args.candidates, "plan_pace": args.plan_pace,
+              "sampler": args.sampler, "runs": runs,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "evaluations": args.evaluations, "bound_chains": bounds if refs else None,
               "seconds": {"train": round(trained - t0), "total": round(time.time() - t0)}, "policies": {}}

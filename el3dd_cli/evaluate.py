@@ -114,9 +114,9 @@ def evaluate(
     workers: int = typer.Option(1, "--workers", help="Parallel simulator processes."),
     step_budget: int = typer.Option(360, "--step-budget", help="Env steps per subtask (CALVIN: 360; 3DDA's code: 1140)."),
     replan_every: int = typer.Option(None, "--replan-every", help="Execute K poses of a plan before re-planning (default: all)."),
-    plan_pace: float = typer.Option(None, "--plan-pace",
-                                    help="Execute a plan at this many metres per env step, as many of its poses as its path "
-                                         "needs (default: every pose, one per step, as 3DDA)."),
+    plan_pace: str = typer.Option("policy", "--plan-pace",
+                                  help="Execute a plan at this many metres per env step, as many of its poses as its path "
+                                       "needs; policy: the policy's own (desk-cpu: 0.012); none: every pose, one per step, as 3DDA."),
     inference_steps: int = typer.Option(None, "--inference-steps", help="Denoising steps (default: the policy's)."),
     candidates: int = typer.Option(1, "--candidates",
                                    help="Plans sampled per planning step (one batch); the medoid is executed (default 1: 3DDA)."),
@@ -144,10 +144,12 @@ def evaluate(
 
     if workers < 1:
         fail(f"--workers must be >= 1, got {workers}")
+    from el3dd_core.policy.pacing import parse_plan_pace
+
     try:
         cfg = EvalConfig(policy=policy, env=env, calvin_config=calvin_config, chains=chains, step_budget=step_budget,
                          replan_every=replan_every, inference_steps=inference_steps, candidates=candidates,
-                         inference=inference, seed=seed, plan_pace=plan_pace, sampler=sampler, device=device,
+                         inference=inference, seed=seed, plan_pace=parse_plan_pace(plan_pace), sampler=sampler, device=device,
                          instructions=instructions, shard=_parse_shard(shard), record=_parse_record(record))
         check_agent(cfg)
     except (ValueError, EnvError, AgentError) as e:

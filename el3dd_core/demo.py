@@ -37,23 +37,12 @@ PAPER_SBERT = "sentence-transformers/all-mpnet-base-v2"
 class DemoConfig:
     """minutes: the whole budget. workers: simulator processes for collect and evaluate.
     chains: evaluation chains (CALVIN's generator). step_budget: env steps per subtask.
-    episodes / vae_steps / chain_length: derived from the budget when None (set them to shrink the
-    demo, as the end-to-end test does). train_minutes: a fixed training time; None fits it to the budget
-    (``training_minutes``).
-    ema_decay: the policy evaluated is the exponential moving average of its weights (``final_ema``);
-    0 evaluates the last weights. Why: at batch 8 the last weights are a noisy point of the
-    optimisation (the keypose error of a 60-minute desk policy jumped between 77 and 110 mm from
-    one checkpoint to the next), and their average solved twice as many first subtasks (measured on the desk).
-    observations / noise_draws: train-ldm's ``--observations`` (the VAE is trained on the same) and
-    ``--noise-draws``; "mixed" and 8 (with the desk-cpu preset's FPS tokens once per observation) are
-    the desk recipe that held over two training seeds (docs/benchmarks.md, 'Desk quality').
-    plan_pace: metres per env step at which the evaluated plans are executed (``evaluate --plan-pace``);
-    None executes every pose of a plan, one per step, as 3DDA. Why 0.012: the desk expert's pace;
-    one pose per step made the desk policies creep (measured on the desk: 23 % -> 49 % success@1 for
-    one policy; docs/benchmarks.md, 'Desk quality').
-    lr: the policy's constant AdamW rate. Why 6e-4, twice 3DDA's 3e-4: a desk hour is short of steps,
-        and two training seeds at 6e-4 (avg len 1.24 and 0.95 over 100 chains) both beat every
-        one-process hour at 3e-4 (0.52-0.88); 1.2e-3 was worse than 6e-4 (docs/benchmarks.md, 'Desk quality').
+    episodes / vae_steps / chain_length: derived from the budget, or the recipe's, when None (set them
+    to shrink the demo, as the end-to-end test does). train_minutes: a fixed training time; None fits it
+    to the budget (``training_minutes``).
+    recipe: what the VAE and the policy train with (``el3dd_core.recipes``): everything but the time
+    budget is the recipe's, and evaluation runs the policy's plans at its own pace, its EMA weights
+    when it trained with them.
     """
 
     minutes: float = 30.0
@@ -63,31 +52,20 @@ class DemoConfig:
     seed: int = 0
     episodes: int | None = None
     train_minutes: float | None = None
-    vae_steps: int = 4000
+    vae_steps: int | None = None
     chain_length: int = 5
-    ema_decay: float = 0.9997
-    observations: str = "mixed"
-    noise_draws: int = 8
-    plan_pace: float | None = 0.012
-    lr: float = 6e-4
+    recipe: str = "desk-cpu"
 
     def __post_init__(self):
         if self.minutes <= 0:
             raise ValueError(f"--minutes must be positive, got {self.minutes}")
         if self.workers < 1 or self.chains < 1:
             raise ValueError("workers and chains must be >= 1")
-        if not 0 <= self.ema_decay < 1:
-            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        from el3dd_core.data.dataset import OBSERVATIONS
+        from el3dd_core.recipes import recipe
 
-        if self.observations not in OBSERVATIONS:  # checked here, not after minutes of collecting
-            raise ValueError(f"observations must be one of {', '.join(OBSERVATIONS)}, got {self.observations!r}")
-        if self.noise_draws < 1:
-            raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr}")
-        if self.plan_pace is not None and not self.plan_pace > 0:
-            raise ValueError(f"plan_pace must be a positive distance per step in metres or None, got {self.plan_pace}")
+        recipe(self.recipe)  # checked here, not after minutes of collecting
+        if self.vae_steps is not None and self.vae_steps < 1:
+            raise ValueError(f"vae_steps must be >= 1, got {self.vae_steps}")
         if self.episodes is None:  # see the module docstring
             self.episodes = max(2, int(self.minutes * self.workers))
         if self.train_minutes is not None and not self.train_minutes > 0:
@@ -114,16 +92,23 @@ class DemoConfig:
         return self.train_minutes if self.train_minutes is not None else 0.5 * self.minutes
 
 
-def started_lr(run: Path, lr: float) -> float:
-    """The rate a half-trained demo policy in ``run`` was started with, else ``lr``. Why: train-ldm
-    refuses to resume at another rate, and a demo folder begun by an older version at another rate
-    (3e-4) should finish as it began, not stop with that error."""
+def started_training(run: Path, fresh):
+    """``fresh`` (a TrainConfig), or, for a half-trained demo policy in ``run``, the options it was started
+    with where a resume must keep them. Why: train-ldm refuses to resume with other options, and a demo
+    folder begun by an older version (another rate, batch or augmentation) should finish as it began, not
+    stop with that error."""
     started = run / "train_config.json"
     if not started.exists():
-        return lr
-    from el3dd_core.training.train_policy import started_options
+        return fresh
+    from dataclasses import fields, replace
 
-    return float(started_options(started).get("lr", lr))
+    from el3dd_core.training.train_policy import RESUME_FIXED_FIELDS, started_options
+
+    have = started_options(started)
+    names = {f.name for f in fields(fresh)}
+    keep = {k: (tuple(v) if isinstance(v, list) else v) for k, v in have.items()
+            if k in RESUME_FIXED_FIELDS and k in names and k not in ("vae", "seed", "components")}
+    return replace(fresh, **keep)
 
 
 def sentence_encoder() -> tuple[object, str]:
@@ -174,15 +159,16 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     from el3dd_core.data.collect import CollectConfig, check_out_dir, collect
     from el3dd_core.data.preprocess import PreprocessConfig, preprocess
     from el3dd_core.evaluation.runner import EvalConfig, evaluate
-    from el3dd_core.policy.configuration import preset
-    from el3dd_core.training.train_policy import TrainConfig, train
-    from el3dd_core.training.train_vae import VAETrainConfig, train_vae
-    from el3dd_core.vae.configuration import VAEConfig
+    from el3dd_core.policy.folders import policy_folder
+    from el3dd_core.recipes import recipe
+    from el3dd_core.training.train_policy import train
+    from el3dd_core.training.train_vae import train_vae
     from el3dd_core.visualization.rerun_log import VisualizeConfig, visualize
     from el3dd_core.visualization.sources import open_episode
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    rec = recipe(cfg.recipe)
     summary_path = out / "demo.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
 
@@ -209,10 +195,10 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     # 3. trajectory VAE
     vae_dir = out / "vae"
     if not (vae_dir / "final" / "metrics.json").exists():
-        vcfg = VAETrainConfig(steps=cfg.vae_steps, val_every=0, observations=cfg.observations)
+        vcfg = rec.vae_train_config(val_every=0, seed=cfg.seed, **({"steps": cfg.vae_steps} if cfg.vae_steps else {}))
         tick = stage("train-vae", vcfg.steps)
         with _timed(summary, "train-vae", summary_path):
-            r = train_vae(out / "data", vae_dir, vcfg, VAEConfig(rotation_target=preset("desk-cpu").rotation_target),
+            r = train_vae(out / "data", vae_dir, vcfg, rec.vae_config(),
                           resume=(vae_dir / "train_config.json").exists(), on_step=lambda step, log: tick(1))
         summary["vae"] = r["validation"]
     else:
@@ -231,34 +217,30 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
             write_json(summary_path, summary)
         left = max(0.05, summary["train_minutes"] - secs.get("train-ldm", 0.0) / 60)  # a resume trains the rest
         note(f"train-ldm: {left:.1f} of {summary['train_minutes']:.1f} minutes of training left in the budget")
-        tcfg = TrainConfig(steps=1_000_000, batch_size=8, val_every=500, checkpoint_every=500, seed=cfg.seed,
-                           components=("sbert",), vae=str(vae_dir), max_minutes=left,
-                           ema_decay=cfg.ema_decay, memory_cache_gb=3.0,  # RAM for read samples (speed only)
-                           instructions="paraphrases", observations=cfg.observations,
-                           noise_draws=cfg.noise_draws, lr=started_lr(run, cfg.lr))
+        tcfg = started_training(run, rec.train_config(seed=cfg.seed, components=("sbert",), vae=str(vae_dir),
+                                                      max_minutes=left))
         # the policy plans in its VAE's rotation frame: the preset's, or "relative" in a demo folder whose VAE
         # was trained by an older version, before the desk-cpu preset planned in "yaw-relative"
-        policy_config = preset("desk-cpu")
+        policy_config = rec.policy_config()
         policy_config.rotation_target = json.loads((vae_dir / "final" / "config.json").read_text()).get("rotation_target", "relative")
         tick = stage("train-ldm", None)
         with _timed(summary, "train-ldm", summary_path):
             r = train(out / "data", run, tcfg, resume=(run / "train_config.json").exists(),
                       policy_config=policy_config, on_step=lambda step, log: tick(1, loss=log["loss"]))
         summary["train_steps"] = r["step"]
-    note(f"train-ldm: EL3DD (latent diffusion + sbert), desk-cpu, {summary.get('train_steps', '?')} steps")
+    note(f"train-ldm: EL3DD (latent diffusion + sbert), the {cfg.recipe} recipe, {summary.get('train_steps', '?')} steps")
 
     # 5. evaluation on CALVIN-protocol chains, told the validation sentences of the data's instruction set
-    policy = run / "final_ema" if cfg.ema_decay and (run / "final_ema").exists() else run / "final"
-    if cfg.ema_decay and policy.name == "final":  # a demo folder trained before the EMA was on
-        note(f"evaluate: {run} has no EMA weights (trained without them); evaluating its last weights")
+    policy = policy_folder(run)  # final_ema when the run trained with the EMA, else final
     summary["policy"] = str(policy)
     ecfg = EvalConfig(policy=str(policy), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,),
-                      plan_pace=cfg.plan_pace, instructions=instructions)
+                      instructions=instructions)
+    pace = ecfg.resolved_plan_pace()
     tick = stage("evaluate", cfg.chains)
     with _timed(summary, "evaluate", summary_path):
         res = evaluate(ecfg, out / "eval", workers=cfg.workers, on_chain=lambda r, extra: tick(1, avg_len=r["success"]))
     summary["results"] = {k: res[k] for k in ("chains", "success_rates", "avg_len", "errors")}
-    pace = f"plans executed at {cfg.plan_pace} m per step" if cfg.plan_pace else "every plan pose, one per step"
+    pace = f"plans executed at {pace} m per step" if pace else "every plan pose, one per step"
     note(f"evaluate: {res['chains']} chains ({pace}), avg len {res['avg_len']:.2f}, "
          f"success@1 {100 * res['success_rates'][0]:.0f}%")
 

@@ -49,10 +49,12 @@ def test_history_poses_are_the_previous_interval_starts_earliest_repeated(desk_h
 def test_the_3dda_preset_trains_with_its_recipe_and_its_policy_clips_and_reads_history(desk_h5, tmp_path):
     from el3dd_core.policy.configuration import PolicyConfig
     from el3dd_core.policy.inference import Policy
-    from el3dd_core.training.train_policy import TrainConfig, train
+    from el3dd_core.recipes import recipe
+    from el3dd_core.training.train_policy import train
 
-    cfg = TrainConfig(preset="3dda-calvin", steps=2, batch_size=2, checkpoint_every=2, val_every=0, val_fraction=0.0)
+    cfg = recipe("3dda-calvin").train_config(steps=2, batch_size=2, checkpoint_every=2, val_every=0, val_fraction=0.0)
     assert (cfg.augment, cfg.weight_decay_exempt, cfg.clip_actions) == ("rescale", "biases", True)
+    assert (cfg.lr, cfg.weight_decay, cfg.ema_decay, cfg.noise_draws) == (3e-4, 5e-3, 0.0, 1)  # 3DDA's CALVIN script
     tiny = PolicyConfig(embedding_dim=24, num_heads=2, backbone="cnn", cnn_width=8, image_size=32, text_tokens=1,
                         num_vl_attn_layers=1, num_proprio_layers=1, num_scene_cross_layers=1, num_self_attn_layers=2,
                         num_branch_layers=1, fps_factor=8, inference_steps=3, history=3)

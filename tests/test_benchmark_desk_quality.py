@@ -1,6 +1,7 @@
 """benchmarks/desk_quality.py: refuses a bad --policies before it trains or evaluates anything; the train-ldm
 commands it runs."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -38,37 +39,56 @@ def _bench(monkeypatch):
     return importlib.import_module("desk_quality")
 
 
-def test_train_seed_reaches_both_policies_and_a_started_run_resumes(tmp_path, monkeypatch):
+def test_both_policies_train_the_recipe_with_only_budget_seed_and_sets(tmp_path, monkeypatch):
     import argparse
 
     bench = _bench(monkeypatch)
-    args = argparse.Namespace(work=tmp_path, data=tmp_path / "d", steps=10, minutes=1.0, ema=0.9997, lr=3e-4,
-                              batch_size=8, memory_cache_gb=0.0, lr_schedule="constant", warmup_steps=0,
-                              observations="mixed", instructions="paraphrases", noise_draws=8, compile="eager",
-                              instruction_noise=0.4, train_seed=3, backbone=None, value_position=None, fps_update="per-observation",
-                              proprio="pose-width", token_stride=4, fps_factor=16,
-                              patch_inputs="rgb-xyz", rotation_target="world", augment="rescale")
+    args = argparse.Namespace(work=tmp_path, data=tmp_path / "d", steps=None, minutes=None, batch_size=None, train_seed=3,
+                              set=["lr=1e-3", "policy.proprio=pose-width"])
     el3dd = bench.train_command(args, "el3dd", ["el3dd"])
     base = bench.train_command(args, "baseline", ["el3dd"])
     for cmd in (el3dd, base):
-        assert cmd[cmd.index("--seed") + 1] == "3"
-        assert cmd[cmd.index("--instruction-noise") + 1] == "0.4"
-        assert cmd[cmd.index("--fps-update") + 1] == "per-observation"
-        assert cmd[cmd.index("--proprio") + 1] == "pose-width"
-        assert cmd[cmd.index("--token-stride") + 1] == "4" and cmd[cmd.index("--fps-factor") + 1] == "16"
-        assert cmd[cmd.index("--patch-inputs") + 1] == "rgb-xyz"
-        assert cmd[cmd.index("--rotation-target") + 1] == "world"
-        assert cmd[cmd.index("--augment") + 1] == "rescale"
+        assert cmd[cmd.index("--seed") + 1] == "3" and cmd[cmd.index("--preset") + 1] == "desk-cpu"
+        assert [cmd[i + 1] for i, a in enumerate(cmd) if a == "--set"] == ["lr=1e-3", "policy.proprio=pose-width"]
+        options = {a for a in cmd if a.startswith("--")}
+        assert options <= {"--out", "--preset", "--seed", "--set", "--vae", "--components"}, options  # the recipe's own
         assert "--resume" not in cmd
     assert el3dd[el3dd.index("--vae") + 1] == str(tmp_path / "vae") and "--vae" not in base
     (tmp_path / "el3dd").mkdir()
     (tmp_path / "el3dd" / "train_config.json").write_text("{}")
     assert bench.train_command(args, "el3dd", ["el3dd"])[-1] == "--resume"
     assert "--resume" not in bench.train_command(args, "baseline", ["el3dd"])
-    args.token_stride = args.fps_factor = args.patch_inputs = None  # unset: the preset's, so no flag
-    assert "--token-stride" not in bench.train_command(args, "el3dd", ["el3dd"])
-    assert "--fps-factor" not in bench.train_command(args, "el3dd", ["el3dd"])
-    assert "--patch-inputs" not in bench.train_command(args, "el3dd", ["el3dd"])
+    args.steps, args.minutes = 10, 1.5
+    cmd = bench.train_command(args, "baseline", ["el3dd"])
+    assert cmd[cmd.index("--steps") + 1] == "10" and cmd[cmd.index("--max-minutes") + 1] == "1.5"
+
+
+def test_a_bad_set_is_refused_before_anything_trains(tmp_path):
+    work = tmp_path / "work"
+    r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(tmp_path / "none"), "--work", str(work),
+                        "--set", "policy.hands=2"], capture_output=True, text=True)
+    assert r.returncode == 2 and "unknown field 'policy.hands'" in r.stderr and not work.exists()
+
+
+@pytest.mark.slow
+def test_the_benchmark_saves_the_recipe_it_trains(desk_h5, tmp_path):
+    """Run end to end on the tiny dataset with budgets only: what the run saved is the desk-cpu recipe's."""
+    import json
+    from dataclasses import asdict
+
+    from el3dd_core.recipes import recipe
+
+    out = tmp_path / "report.json"
+    r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(desk_h5), "--work", str(tmp_path / "w"), "--steps", "2",
+                        "--vae-set", "steps=5", "--chains", "1", "--policies", "el3dd", "--bounds", "skip", "--out", str(out)],
+                       capture_output=True, text=True, timeout=900, env={**os.environ, "EL3DD_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = json.loads(out.read_text())
+    want = json.loads(json.dumps(asdict(recipe("desk-cpu").train_config())))
+    saved = report["runs"]["el3dd"]["training"]
+    assert {k for k in want if saved[k] != want[k]} == {"steps", "components", "vae"}
+    assert report["recipe"] == "desk-cpu" and report["lr"] == want["lr"] and report["plan_pace"] == "policy"
+    assert json.loads((tmp_path / "w" / "eval-el3dd-calvin" / "eval_config.json").read_text())["plan_pace"] == 0.012
 
 
 def test_processes_train_under_torchrun_and_must_divide_the_batch(tmp_path, monkeypatch):
@@ -79,7 +99,7 @@ def test_processes_train_under_torchrun_and_must_divide_the_batch(tmp_path, monk
     assert two[-2:] == ["-m", "el3dd_cli.main"]
     work = tmp_path / "work"
     r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(tmp_path / "none"), "--work", str(work),
-                        "--processes", "3", "--batch-size", "8"], capture_output=True, text=True)
+                        "--processes", "3", "--batch-size", "8"], capture_output=True, text=True)  # 3 does not divide 8
     assert r.returncode == 2 and "--processes 3" in r.stderr and not work.exists()
 
 

@@ -323,12 +323,11 @@ def test_lseg_feature_cache_trains(desk_data, tmp_path):
 
 
 @pytest.mark.parametrize("args,problem", [
-    (["--diffusion", "latent"], "needs --vae"),
     (["--vae", "{tmp}"], "not a trajectory VAE"),
-    (["--vae", "{tmp}", "--diffusion", "action"], "--vae is for latent diffusion"),
+    (["--vae", "{tmp}", "--set", "policy.diffusion=action"], "policy.diffusion cannot be set: --vae chooses latent diffusion"),
     (["--components", "lseg"], "needs --backbone-weights"),
     (["--components", "sbert,clip"], "unknown component"),
-    (["--sbert-combine", "sum"], "sbert_combine must be"),
+    (["--set", "policy.sbert_combine=sum"], "sbert_combine must be"),
 ])
 def test_train_ldm_bad_input(args, problem, desk_h5, tmp_path):
     args = [a.replace("{tmp}", str(tmp_path)) for a in args]
@@ -338,39 +337,39 @@ def test_train_ldm_bad_input(args, problem, desk_h5, tmp_path):
 
 
 def test_train_vae_cli(desk_h5, tmp_path):
-    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "v"), "--steps", "3", "--width", "32",
-                                   "--layers", "1", "--val-every", "3"])
+    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "v"), "--steps", "3", "--set", "vae.width=32",
+                                   "--set", "vae.num_layers=1", "--set", "val_every=3", "--set", "observations=keyposes"])
     assert res.exit_code == 0, res.output
     assert "held-out reconstruction" in res.output and (tmp_path / "v" / "final" / "metrics.json").exists()
     res = CliRunner().invoke(app, ["train-vae", str(tmp_path), "--out", str(tmp_path / "w")])
     assert res.exit_code == 1 and "not a preprocessed" in res.output
-    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "f"), "--steps", "3", "--width", "32",
-                                   "--layers", "1", "--observations", "mixed"])
+    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "f"), "--steps", "3",
+                                   "--set", "vae.width=32", "--set", "vae.num_layers=1"])  # the recipe's mixed observations
     assert res.exit_code == 0, res.output
     metrics = json.loads((tmp_path / "f" / "final" / "metrics.json").read_text())
     assert metrics["observations"] == "mixed" and "val_pos_mm" in metrics["validation_interval_starts"]
-    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "g"), "--observations", "all"])
+    res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "g"), "--set", "observations=all"])
     assert res.exit_code == 1 and "observations must be one of" in res.output
 
 
 def test_train_ldm_notes_a_vae_that_never_saw_the_policys_frames(desk_h5, tiny_vae, tmp_path):
-    args = ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--rotation-target", "relative", "--steps", "1",
-            "--val-every", "0", "--checkpoint-every", "0", "--observations"]
-    res = CliRunner().invoke(app, args + ["mixed", "--out", str(tmp_path / "m")])
+    args = ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--set", "policy.rotation_target=relative", "--steps", "1",
+            "--batch-size", "2", "--set", "val_every=0", "--set", "checkpoint_every=0", "--set"]
+    res = CliRunner().invoke(app, args + ["observations=mixed", "--out", str(tmp_path / "m")])
     assert res.exit_code == 0, res.output
-    assert "trained on interval starts only" in res.output and "--observations mixed" in res.output
-    res = CliRunner().invoke(app, args + ["keyposes", "--out", str(tmp_path / "k")])
+    assert "trained on interval starts only" in res.output and "--set observations=mixed" in res.output
+    res = CliRunner().invoke(app, args + ["observations=keyposes", "--out", str(tmp_path / "k")])
     assert res.exit_code == 0 and "interval starts only" not in res.output
 
 
 def test_train_ldm_names_both_fixes_for_a_vae_of_another_frame(desk_h5, tiny_vae, tmp_path):
     """A relative VAE (one trained before desk-cpu moved to yaw-relative) under the desk-cpu preset: one
     line naming the policy's option that matches the VAE, and the VAE's that matches the policy."""
-    res = CliRunner().invoke(app, ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--steps", "1", "--val-every", "0",
-                                   "--checkpoint-every", "0", "--out", str(tmp_path / "m")])
+    res = CliRunner().invoke(app, ["train-ldm", str(desk_h5), "--vae", str(tiny_vae[0]), "--steps", "1", "--set", "val_every=0",
+                                   "--set", "checkpoint_every=0", "--out", str(tmp_path / "m")])
     assert res.exit_code == 1 and "Traceback" not in res.output, res.output
-    assert "trained on relative rotations" in res.output and "pass --rotation-target relative" in res.output
-    assert "train-vae --rotation-target yaw-relative" in res.output
+    assert "trained on relative rotations" in res.output and "--set policy.rotation_target=relative" in res.output
+    assert "train-vae --set vae.rotation_target=yaw-relative" in res.output
 
 
 def test_latent_sampling_is_not_clipped_to_the_action_range():

@@ -1,17 +1,19 @@
 """el3dd demo end to end, shrunk: every stage runs, the outputs exist, a second run resumes."""
 
 import json
+from dataclasses import asdict
 
 import pytest
 
-from el3dd_core.demo import DemoConfig, run_demo, started_lr
+from el3dd_core.demo import DemoConfig, run_demo, started_training
+from el3dd_core.recipes import recipe
 
 
 @pytest.mark.slow
 def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setenv("EL3DD_CACHE", str(tmp_path / "cache"))
     cfg = DemoConfig(minutes=1, workers=2, chains=2, step_budget=20, episodes=2, train_minutes=0.1, vae_steps=50,
-                     chain_length=1)
+                     chain_length=1)  # budgets only: no tuning
     stages, notes = [], []
 
     def stage(name, total):
@@ -24,16 +26,25 @@ def test_demo_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     assert (tmp_path / "demo" / "chain_0000.rrd").exists() and s["results"]["chains"] == 2
     assert s["policy"] == str(tmp_path / "demo" / "policy" / "final_ema")  # the EMA weights are evaluated
     results = json.loads((tmp_path / "demo" / "eval" / "results.json").read_text())
-    # the desk recipe that held over two seeds reaches the stages: paced execution, mixed observations,
-    # eight noise draws, the FPS tokens once per observation (the desk-cpu preset)
+    # the recipe reaches every stage: what the demo saved is the desk-cpu recipe's, but for the time budget
     assert json.loads((tmp_path / "demo" / "eval" / "eval_config.json").read_text())["plan_pace"] == 0.012
     trained = json.loads((tmp_path / "demo" / "policy" / "train_config.json").read_text())["train"]
-    assert trained["observations"] == "mixed" and trained["noise_draws"] == 8 and trained["lr"] == 6e-4
+    want = json.loads(json.dumps(asdict(recipe("desk-cpu").train_config(components=("sbert",), vae=str(tmp_path / "demo" / "vae")))))
+    differ = {k for k in want if trained[k] != want[k]}
+    assert differ == {"max_minutes"}, differ  # the budget's share, 0.1 minutes here
+    assert trained["augment"] == "rescale" and trained["recipe"] == "desk-cpu"
     saved = json.loads((tmp_path / "demo" / "policy" / "final" / "config.json").read_text())
-    assert saved["fps_update"] == "per-observation"
+    policy = json.loads(json.dumps(asdict(recipe("desk-cpu").policy_config())))
+    from_data = {"text_dim", "sbert_dim", "position_bounds", "diffusion", "vae"}
+    assert {k for k in policy if saved[k] != policy[k]} <= from_data
     # the desk-cpu preset's level-hand frame, in the VAE and in the policy that plans through it
     assert saved["rotation_target"] == "yaw-relative" == saved["vae"]["rotation_target"]
-    assert json.loads((tmp_path / "demo" / "vae" / "final" / "config.json").read_text())["rotation_target"] == "yaw-relative"
+    vae_run = json.loads((tmp_path / "demo" / "vae" / "train_config.json").read_text())
+    want_vae = json.loads(json.dumps(asdict(recipe("desk-cpu").vae_train_config(steps=50, val_every=0))))
+    assert {k for k in want_vae if vae_run["train"][k] != want_vae[k]} == set()
+    vae_cfg = json.loads((tmp_path / "demo" / "vae" / "final" / "config.json").read_text())
+    want_vcfg = asdict(recipe("desk-cpu").vae_config())
+    assert {k for k in want_vcfg if vae_cfg[k] != want_vcfg[k]} <= {"position_bounds", "scale_factor"}
     spent = json.loads((tmp_path / "demo" / "demo.json").read_text())
     assert set(spent["stage_seconds"]) == {"collect", "preprocess", "train-vae", "train-ldm", "evaluate", "visualize"}
     assert spent["train_minutes"] == 0.1
@@ -58,17 +69,10 @@ def test_demo_config_derives_the_budget():
         DemoConfig(train_minutes=0)
     with pytest.raises(ValueError, match="positive"):
         DemoConfig(minutes=0)
-    with pytest.raises(ValueError, match="ema_decay"):
-        DemoConfig(ema_decay=1.0)
-    with pytest.raises(ValueError, match="plan_pace"):
-        DemoConfig(plan_pace=0.0)
-    with pytest.raises(ValueError, match="lr"):
-        DemoConfig(lr=0.0)
-    assert DemoConfig(plan_pace=None).plan_pace is None  # every pose, one per step (3DDA)
-    with pytest.raises(ValueError, match="observations must be one of"):
-        DemoConfig(observations="keypose")
-    with pytest.raises(ValueError, match="noise_draws"):
-        DemoConfig(noise_draws=0)
+    with pytest.raises(ValueError, match="unknown recipe"):
+        DemoConfig(recipe="desk")
+    with pytest.raises(ValueError, match="vae_steps"):
+        DemoConfig(vae_steps=0)
 
 
 def test_cli_refuses_a_bad_budget(tmp_path):
@@ -91,14 +95,18 @@ def test_an_interrupted_stage_still_counts_against_the_budget(tmp_path):
     assert 60.0 <= saved < 61.0  # added to what an earlier run had spent, and saved for the resume
 
 
-def test_a_resumed_demo_policy_keeps_the_rate_it_started_with(tmp_path):
-    assert started_lr(tmp_path / "policy", 6e-4) == 6e-4  # nothing started: the demo's rate
+def test_a_resumed_demo_policy_keeps_the_options_it_started_with(tmp_path):
+    fresh = recipe("desk-cpu").train_config(components=("sbert",), vae="v", max_minutes=3.0)
+    assert started_training(tmp_path / "policy", fresh) == fresh  # nothing started: the recipe
     (tmp_path / "policy").mkdir()
-    (tmp_path / "policy" / "train_config.json").write_text(json.dumps({"train": {"lr": 3e-4}}))
-    assert started_lr(tmp_path / "policy", 6e-4) == 3e-4  # begun before the rate changed: finishes at 3e-4
+    (tmp_path / "policy" / "train_config.json").write_text(json.dumps({"train": {"lr": 3e-4, "batch_size": 8, "augment": "none",
+                                                                                   "max_minutes": 15.0, "vae": "elsewhere"}}))
+    old = started_training(tmp_path / "policy", fresh)  # begun by an older demo: finishes as it began
+    assert (old.lr, old.batch_size, old.augment) == (3e-4, 8, "none")
+    assert old.max_minutes == 3.0 and old.vae == "v"  # the budget left and this folder's VAE are today's
     (tmp_path / "policy" / "train_config.json").write_text("{not json")
     with pytest.raises(ValueError, match="train_config.json: not a train-ldm run config"):
-        started_lr(tmp_path / "policy", 6e-4)  # one line naming the file, not a traceback
+        started_training(tmp_path / "policy", fresh)  # one line naming the file, not a traceback
 
 
 def test_a_demo_collected_before_the_instruction_sets_resumes_with_the_desks(tmp_path):

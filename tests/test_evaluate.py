@@ -270,7 +270,7 @@ def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     (["random", "--inference", "fast"], "inference must be"),
     (["random", "--candidates", "0"], "candidates must be"),
     (["random", "--shard", "x"], "--shard must look like"),
-    (["random", "--plan-pace", "0"], "--plan-pace must be a positive"),
+    (["random", "--plan-pace", "0"], "--plan-pace must be 'policy', 'none' or a positive"),
     (["random", "--sampler", "euler"], "--sampler must be one of"),
     (["random", "--sampler", "ddim-zero", "--candidates", "2"], "--candidates must be 1"),
     (["random", "--instructions", "held-out"], "--instructions must be calvin or desk, got 'held-out'"),

@@ -43,3 +43,20 @@ def test_ablation_script_runs_all_six_rows(desk_h5, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     table = (tmp_path / "abl" / "table.md").read_text().splitlines()
     assert len([line for line in table if line.startswith("| ") and "%" in line]) == 6
+    # every row trains the desk-cpu recipe: what each run saved differs from it only by its row and the budget
+    import json
+    from dataclasses import asdict
+
+    from el3dd_core.recipes import recipe
+
+    want = json.loads(json.dumps(asdict(recipe("desk-cpu").train_config())))
+    policy = json.loads(json.dumps(asdict(recipe("desk-cpu").policy_config())))
+    for row in ("baseline", "sbert", "lseg", "sbert_lseg", "ldm", "el3dd"):
+        saved = json.loads((tmp_path / "abl" / row / "train_config.json").read_text())["train"]
+        assert {k for k in want if saved[k] != want[k]} <= {"steps", "components", "vae"}, row
+        config = json.loads((tmp_path / "abl" / row / "final" / "config.json").read_text())
+        lseg = {"backbone", "backbone_weights", "lseg_size"} if "lseg" in row or row == "el3dd" else set()
+        assert {k for k in policy if config[k] != policy[k]} <= {"text_dim", "sbert_dim", "position_bounds", "diffusion", "vae"} | lseg, row
+    vae = json.loads((tmp_path / "abl" / "vae" / "train_config.json").read_text())["train"]
+    want_vae = json.loads(json.dumps(asdict(recipe("desk-cpu").vae_train_config())))
+    assert {k for k in want_vae if vae[k] != want_vae[k]} == {"steps"}

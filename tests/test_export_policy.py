@@ -67,7 +67,7 @@ def test_an_intermediate_checkpoint_of_an_unfinished_run_loads_and_plans(ema_run
 
 
 def test_refusals(ema_run, tiny_policy, tmp_path):
-    with pytest.raises(ExportError, match="trained without --ema"):
+    with pytest.raises(ExportError, match="trained without the EMA"):
         export_policy(tiny_policy / "checkpoints" / "step_00000002", tmp_path / "a", "ema")
     (tmp_path / "taken").mkdir()
     with pytest.raises(ExportError, match="already exists"):

@@ -121,7 +121,7 @@ def test_bad_settings_and_observations_are_refused(tiny_policy):
         Policy.from_pretrained(tiny_policy, replan_every=20)
     with pytest.raises(AgentError, match=r"^--replan-every must be in 1\.\.19"):
         PolicyAgent(tiny_policy, DeskEvalEnv.cameras, replan_every=0)
-    with pytest.raises(AgentError, match="^--plan-pace must be a positive"):
+    with pytest.raises(AgentError, match="^--plan-pace must be 'policy', None or a positive"):
         PolicyAgent(tiny_policy, DeskEvalEnv.cameras, plan_pace=0)
     with pytest.raises(AgentError, match="^--sampler ddim-zero draws one deterministic plan .*: --candidates must be 1"):
         PolicyAgent(tiny_policy, DeskEvalEnv.cameras, sampler="ddim-zero", candidates=2)

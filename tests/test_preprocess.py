@@ -312,7 +312,8 @@ def test_augmented_samples_from_the_memory_cache_equal_those_read_from_disk(proc
     assert any(not torch.equal(draws[0], d) for d in draws[1:3])
     drawn = cached[0]
     drawn["rgb"].zero_(), drawn["pcd"].zero_()  # a caller's in-place change of an augmented hit stays its own
-    kept_rgb = next(iter(cached._memory.values()))[0]
+    fi, s, _ = cached.index[0]
+    kept_rgb = cached.reader.kept(fi, s)[0]
     torch.testing.assert_close(kept_rgb, plain[0]["rgb"], rtol=0, atol=0)
 
 
@@ -321,20 +322,20 @@ def test_small_file_pool_closes_files_and_gives_the_same_samples(processed):
     files; evicted files are closed (the cheap way) and reopened, and samples do not change."""
     _, dst, _ = processed
     all_open = EpisodeDataset(dst, DatasetConfig())
-    assert all_open._max_open == len(all_open.files) >= 2
+    assert all_open.reader.max_open == len(all_open.files) >= 2
     pooled = EpisodeDataset(dst, DatasetConfig())
-    pooled._max_open = 1
+    pooled.reader.max_open = 1
     order = [i for i in range(len(pooled)) for _ in range(2)][::-1] + list(range(len(pooled)))
     for i in order:
         a, b = all_open[i], pooled[i]
-        assert len(pooled._handles) == 1 and set(pooled._datasets) == set(pooled._handles)
+        (open_fi,) = pooled.reader.open_files
+        assert pooled.reader.open_count == 1 and pooled.reader.datasets(open_fi)
         for k in ("pcd", "rgb", "trajectory", "curr_gripper"):
             torch.testing.assert_close(a[k], b[k])
-    assert len(pooled._small) == len(pooled.files)  # the small arrays outlive their file's handle
-    closed = [fi for fi in range(len(pooled.files)) if fi not in pooled._handles]
+    assert all(pooled.reader.holds_small(fi) for fi in range(len(pooled.files)))  # they outlive their file's handle
+    closed = [fi for fi in range(len(pooled.files)) if fi not in pooled.reader.open_files]
     assert closed  # evicted files were really closed: HDF5 refuses to reopen an open file for writing
-    for fi in list(all_open._handles):
-        all_open._close(fi)
+    all_open.reader.close_all()
     with h5py.File(dst / pooled.files[closed[0]], "r+") as h:
         assert "rgb_static" in h
 
@@ -394,7 +395,7 @@ def test_memory_cache_gives_the_same_samples_within_its_budget(processed, tiny_r
                 assert torch.equal(a[k], b[k]), k
     assert kept.memory_cached == (2, 2 * per_sample)
     fi = kept.index[0][0]
-    kept._datasets[fi] = {}  # reading the images of sample 0 again would fail
+    kept.reader.datasets(fi).clear()  # reading the images of sample 0 again would fail
     changed = kept[0]
     changed["rgb"].zero_(), changed["pcd"].zero_()  # a caller's in-place change stays its own
     assert torch.equal(kept[0]["rgb"], one["rgb"]) and torch.equal(kept[0]["pcd"], one["pcd"])

@@ -95,11 +95,12 @@ def test_the_dataset_and_the_vae_draw_the_same_targets(desk_h5, frame):
         s, r = ds[i], rel_ds[i]
         torch.testing.assert_close(traj[i], s["trajectory"].float(), atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(s["trajectory"][:, :3].float(), r["trajectory"][:, :3])
-        robot = ds._small[ds.index[i][0]]["robot_obs"]
-        direct = sample_targets(robot, s["frame"], s["next_keypose"], 20, ds._small[ds.index[i][0]]["actions"],
+        small = ds.reader.small(ds.index[i][0])
+        robot = small["robot_obs"]
+        direct = sample_targets(robot, s["frame"], s["next_keypose"], 20, small["actions"],
                                 ds.target_source, frame)["trajectory"]
         np.testing.assert_allclose(np.asarray(s["trajectory"])[:, 3:], direct[:, 3:], atol=2e-5)
-        starts += int("targets" in ds._small[ds.index[i][0]] and s["frame"] in ds._small[ds.index[i][0]]["targets"])
+        starts += int("targets" in small and s["frame"] in small["targets"])
     assert starts > 0  # the stored-target path was exercised
     with pytest.raises(ValueError, match="rotation_target must be one of"):
         DatasetConfig(rotation_target="absolute")
@@ -140,22 +141,22 @@ def test_a_world_policy_needs_a_world_vae_and_plans_in_the_world_frame(desk_h5, 
 
 def test_train_vae_takes_its_frame_from_the_preset_it_is_for(desk_h5, tmp_path):
     """The README's stage commands, train-vae then train-ldm --vae, both on their default preset, agree on
-    the frame; --preset 3dda-calvin gives 3DDA's relative one; --rotation-target overrides either."""
+    the frame; --preset 3dda-calvin gives 3DDA's relative one; --set vae.rotation_target overrides either."""
     from typer.testing import CliRunner
 
     from el3dd_cli.main import app
 
-    tiny = ["--steps", "2", "--width", "32", "--batch-size", "8", "--val-every", "0", "--checkpoint-every", "0"]
+    tiny = ["--steps", "2", "--set", "vae.width=32", "--batch-size", "8", "--set", "val_every=0", "--set", "checkpoint_every=0"]
     for name, extra, frame in [("d", [], "yaw-relative"), ("c", ["--preset", "3dda-calvin"], "relative"),
-                               ("w", ["--preset", "3dda-calvin", "--rotation-target", "world"], "world")]:
+                               ("w", ["--preset", "3dda-calvin", "--set", "vae.rotation_target=world"], "world")]:
         res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / name), *tiny, *extra])
         assert res.exit_code == 0, res.output
         assert json.loads((tmp_path / name / "final" / "config.json").read_text())["rotation_target"] == frame
         assert f"{frame} rotations" in res.output
     res = CliRunner().invoke(app, ["train-ldm", str(desk_h5), "--out", str(tmp_path / "p"), "--vae", str(tmp_path / "d"),
-                                   "--steps", "1", "--val-every", "0", "--checkpoint-every", "0",
+                                   "--steps", "1", "--set", "val_every=0", "--set", "checkpoint_every=0",
                                    "--batch-size", "2"])
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "p" / "final" / "config.json").read_text())["rotation_target"] == "yaw-relative"
     res = CliRunner().invoke(app, ["train-vae", str(desk_h5), "--out", str(tmp_path / "x"), "--preset", "huge"])
-    assert res.exit_code == 1 and "unknown preset 'huge'" in res.output and not (tmp_path / "x").exists()
+    assert res.exit_code == 1 and "unknown recipe 'huge'" in res.output and not (tmp_path / "x").exists()

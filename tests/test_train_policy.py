@@ -113,27 +113,34 @@ def test_ddp_two_processes_equal_one(h5data, tmp_path, compile_mode):
         torch.testing.assert_close(a[k], b[k], atol=2e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("args,problem", [(["--preset", "huge"], "unknown preset"), (["--diffusion", "latent"], "needs --vae"),
+@pytest.mark.parametrize("args,problem", [(["--preset", "huge"], "unknown recipe"),
                                           (["--components", "lseg"], "needs --backbone-weights"),
-                                          (["--observations", "all"], "observations must be"),
-                                          (["--proprio", "full"], "proprio must be"),
-                                          (["--augment", "flip"], "augment must be"),
-                                          (["--lr-schedule", "step"], "lr_schedule must be"),
-                                          (["--warmup-steps", "1000", "--steps", "10"], "warmup_steps must be"),
-                                          (["--memory-cache-gb", "-1"], "memory_cache_gb must be"),
-                                          (["--rotary-scale", "0"], "rotary_scale must be"),
-                                          (["--token-stride", "2"], "token_stride must be"),
-                                          (["--backbone", "vit"], "backbone must be one of"),
-                                          (["--backbone", "lseg"], "the lseg backbone is the lseg component"),
-                                          (["--backbone", "clip_rn50", "--token-stride", "4"], "needs the 'cnn' or 'patch'"),
-                                          (["--value-position", "absolute"], "value_position must be"),
-                                          (["--instructions", "any"], "instructions must be one of"),
-                                          (["--noise-draws", "0"], "noise_draws must be"),
-                                          (["--instruction-noise", "-1"], "instruction_noise must be in"),
-                                          (["--fps-factor", "0"], "fps_factor must be"),
-                                          (["--patch-inputs", "xyz"], "patch_inputs must be one of"),
-                                          (["--backbone", "cnn", "--patch-inputs", "rgb-xyz"], "needs the 'patch' backbone"),
-                                          (["--fps-update", "once"], "fps_update must be one of")])
+                                          (["--set", "observations=all"], "observations must be"),
+                                          (["--set", "policy.proprio=full"], "proprio must be"),
+                                          (["--set", "augment=flip"], "augment must be"),
+                                          (["--set", "lr_schedule=step"], "lr_schedule must be"),
+                                          (["--set", "warmup_steps=1000", "--steps", "10"], "warmup_steps must be"),
+                                          (["--set", "memory_cache_gb=-1"], "memory_cache_gb must be"),
+                                          (["--set", "policy.rotary_scale=0"], "rotary_scale must be"),
+                                          (["--set", "policy.token_stride=2"], "token_stride must be"),
+                                          (["--set", "policy.backbone=vit"], "backbone must be one of"),
+                                          (["--set", "policy.backbone=lseg"], "the lseg backbone is the lseg component"),
+                                          (["--set", "policy.backbone=clip_rn50", "--set", "policy.token_stride=4"], "needs the 'cnn' or 'patch'"),
+                                          (["--set", "policy.value_position=absolute"], "value_position must be"),
+                                          (["--set", "instructions=any"], "instructions must be one of"),
+                                          (["--set", "noise_draws=0"], "noise_draws must be"),
+                                          (["--set", "instruction_noise=-1"], "instruction_noise must be in"),
+                                          (["--set", "policy.fps_factor=0"], "fps_factor must be"),
+                                          (["--set", "policy.patch_inputs=xyz"], "patch_inputs must be one of"),
+                                          (["--set", "policy.backbone=cnn", "--set", "policy.patch_inputs=rgb-xyz"], "needs the 'patch' backbone"),
+                                          (["--set", "policy.fps_update=once"], "fps_update must be one of"),
+                                          (["--set", "learning_rate=1"], "unknown field 'learning_rate'"),
+                                          (["--set", "policy.hands=2"], "unknown field 'policy.hands'"),
+                                          (["--set", "lr"], "give field=value"),
+                                          (["--set", "lr=fast"], "lr='fast': not a valid float"),
+                                          (["--set", "policy.text_dim=8"], "policy.text_dim cannot be set"),
+                                          (["--set", "vae=x"], "vae cannot be set: give --vae"),
+                                          (["--config", "{missing}"], "cannot read the config file")])
 def test_cli_bad_input(h5data, tmp_path, args, problem):
     """In process (a subprocess per case cost 4 s of imports); test_cli_unprocessed_data below runs
     the real command line once."""
@@ -143,6 +150,7 @@ def test_cli_bad_input(h5data, tmp_path, args, problem):
     from el3dd_cli.main import app
 
     threads = torch.get_num_threads()
+    args = [a.replace("{missing}", str(tmp_path / "missing.json")) for a in args]
     try:
         res = CliRunner().invoke(app, ["train-ldm", str(h5data), "--out", str(tmp_path / "r"), *args])
     finally:
@@ -243,8 +251,8 @@ def test_frame_observations_give_every_frame_a_sample(h5data):
     from el3dd_core.geometry.trajectory import sample_targets
 
     f0, s0, e0 = keyed.index[0]
-    every._file(f0)
-    fresh = sample_targets(every._small[f0]["robot_obs"], s0, e0, 20, every._small[f0]["actions"], every.target_source)
+    small = every.reader.small(f0)
+    fresh = sample_targets(small["robot_obs"], s0, e0, 20, small["actions"], every.target_source)
     np.testing.assert_allclose(fresh["trajectory"], keyed[0]["trajectory"].numpy(), atol=1e-5)
     assert meta["files"]
     with pytest.raises(ValueError, match="observations"):
@@ -317,8 +325,8 @@ def test_unfinished_cosine_schedule_is_noted():
 def test_cli_notes_a_cosine_schedule_the_clock_stopped(h5data, tmp_path):
     """What the note catches: a budgeted cosine run with more --steps than the clock allows ends at a high rate."""
     r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "train-ldm", str(h5data), "--out", str(tmp_path / "r"),
-                        "--steps", "50", "--lr-schedule", "cosine", "--max-minutes", "0.0001",
-                        "--val-every", "0", "--checkpoint-every", "0"], capture_output=True, text=True)
+                        "--steps", "50", "--set", "lr_schedule=cosine", "--max-minutes", "0.0001",
+                        "--set", "val_every=0", "--set", "checkpoint_every=0"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "the clock stopped the cosine schedule at step 1 of 50" in " ".join(r.stderr.split())
 
@@ -588,6 +596,8 @@ def test_3ddas_decay_exemption_leaves_exactly_the_biases_undecayed():
     names = {id(p): n for n, p in named}
     assert {names[id(p)] for p in exempt["params"]} == {n for n, _ in named if "bias" in n}
     assert any(n.endswith("norm.weight") for n in (names[id(p)] for p in decayed["params"]))  # as in 3DDA
-    assert TrainConfig(preset="3dda-calvin").weight_decay_exempt == "biases" and _cfg().weight_decay_exempt == "none"
+    from el3dd_core.recipes import recipe
+
+    assert recipe("3dda-calvin").train_config().weight_decay_exempt == "biases" and _cfg().weight_decay_exempt == "none"
     with pytest.raises(ValueError, match="weight_decay_exempt must be one of"):
         _cfg(weight_decay_exempt="norms")

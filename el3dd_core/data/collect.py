@@ -296,7 +296,7 @@ def _sentence_embeddings(sentences: list[str]) -> np.ndarray | None:
 
 def write_index(out: Path, metas: list[dict]) -> None:
     """CALVIN's index files, from the finished episodes (all written atomically)."""
-    from el3dd_core.sim import cameras as C
+    from el3dd_core.calvin_scene import CAMERAS, STATIC_T_WORLD_CAM, T_TCP_CAM
 
     ranges = np.array([[m["start"], m["end"]] for m in metas if m["end"] >= m["start"]], dtype=np.int64).reshape(-1, 2)
     with atomic_path(out / "ep_start_end_ids.npy", ".npy") as tmp:
@@ -317,8 +317,8 @@ def write_index(out: Path, metas: list[dict]) -> None:
     write_json(out / "cameras.json", {
         name: {"width": s.width, "height": s.height, "fov": s.fov_deg, "near": s.near, "far": s.far,
                "intrinsics": s.intrinsics.tolist(),
-               **({"T_world_cam": C.STATIC_T_WORLD_CAM.tolist()} if name == "static" else {"T_tcp_cam": C.T_TCP_CAM.tolist()})}
-        for name, s in C.CAMERAS.items()
+               **({"T_world_cam": STATIC_T_WORLD_CAM.tolist()} if name == "static" else {"T_tcp_cam": T_TCP_CAM.tolist()})}
+        for name, s in CAMERAS.items()
     })
 
 

@@ -1,10 +1,12 @@
 """Training samples from preprocessed h5 episodes, read lazily.
 
-One sample per (segment, keypose interval): the observation at frame ``s`` (the segment start or
-a keypose; with ``observations="frames"`` every frame, with ``"mixed"`` both) and the trajectory from ``s`` to the next keypose, resampled to ``num_poses - 1`` poses
-relative to the current gripper (3DDA's targets). Memory stays bounded: only the index
-(file, frame pairs) is held; frames are read on demand, each worker opening its own h5 handles.
-Depth is lifted to world points here, on tensors, in one vectorised op per camera.
+One sample per (segment, keypose interval): the observation at frame ``s`` (the segment start or a
+keypose; with ``observations="frames"`` every frame, with ``"mixed"`` both) and the trajectory from
+``s`` to the next keypose, resampled to ``num_poses - 1`` poses relative to the current gripper
+(3DDA's targets). ``EpisodeDataset`` composes three pieces: ``sample_index`` (which frame each sample
+observes), ``episode_reader`` (the h5 files, read on demand through a bounded pool of handles, and the
+memory cache) and ``transforms`` (depth lifted to world points on tensors, one vectorised op per
+camera; the resizes; the rescale augmentation).
 """
 
 from __future__ import annotations
@@ -14,18 +16,21 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from el3dd_core.data.calvin_split import DataError
 from el3dd_core.data.embeddings import read_embeddings
-from el3dd_core.encoders.image import prepare_rgb
-from el3dd_core.geometry.trajectory import gripper_state, rotations_from_relative, sample_intervals, sample_targets
+from el3dd_core.data.episode_reader import EpisodeReader
+from el3dd_core.data.sample_index import OBSERVATIONS, SampleIndex, build_sample_index
+from el3dd_core.data.transforms import camera_frame, intrinsic_relative, lift_depth, rescale, to_model_size
+from el3dd_core.geometry.trajectory import gripper_state, rotations_from_relative, sample_targets
 
+# What other modules import from here; lift_depth, intrinsic_relative (transforms) and OBSERVATIONS
+# (sample_index) are re-exported.
+__all__ = ["INSTRUCTIONS", "OBSERVATIONS", "DatasetConfig", "EpisodeDataset", "intrinsic_relative", "lift_depth",
+           "read_paraphrases"]
 
-OBSERVATIONS = ("keyposes", "frames", "mixed")
 INSTRUCTIONS = ("recorded", "paraphrases")
 
 
@@ -119,27 +124,13 @@ class DatasetConfig:
             raise ValueError("num_poses must be >= 3")
 
 
-def lift_depth(depth: torch.Tensor, K: torch.Tensor, T_world_cam: torch.Tensor) -> torch.Tensor:
-    """(B, H, W) metric depth -> (B, 3, H, W) world points; pybullet/CALVIN camera conventions."""
-    b, h, w = depth.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=depth.dtype), torch.arange(w, dtype=depth.dtype), indexing="ij")
-    fx, fy, cx, cy = K[:, 0, 0, None, None], K[:, 1, 1, None, None], K[:, 0, 2, None, None], K[:, 1, 2, None, None]
-    x = (u - cx) * depth / fx
-    y = -(v - cy) * depth / fy
-    cam = torch.stack([x, y, -depth, torch.ones_like(depth)], dim=1).reshape(b, 4, -1)
-    return (T_world_cam.to(depth.dtype) @ cam)[:, :3].reshape(b, 3, h, w)
-
-
-def intrinsic_relative(traj: np.ndarray) -> np.ndarray:
-    """(P, 9) relative targets (xyz, 6D of the wrapped Euler difference under pybullet's convention)
-    -> the same difference turned into a rotation by 3DDA's Rx Ry Rz."""
-    from el3dd_core.geometry.rotations import intrinsic_xyz_to_matrix, matrix_to_6d, matrix_to_euler, sixd_to_matrix
-
-    delta = matrix_to_euler(sixd_to_matrix(traj[:, 3:]))
-    return np.concatenate([traj[:, :3], matrix_to_6d(intrinsic_xyz_to_matrix(delta))], -1)
-
-
 class EpisodeDataset(torch.utils.data.Dataset):
+    """The samples of ``files`` (default: every episode in ``root/meta.json``) cut as ``cfg`` says.
+
+    Public pieces: ``index`` (the (file, frame, next keypose) of every sample), ``sample_index``,
+    ``reader`` (the open files, their small arrays and the memory cache), ``augment_round``.
+    """
+
     def __init__(self, root: str | os.PathLike, cfg: DatasetConfig | None = None, files: list[str] | None = None, seed: int = 0):
         self.root = Path(root)
         self.cfg = cfg or DatasetConfig()
@@ -154,19 +145,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         # between frames as preprocess filled in the stored ones; before the choice: step and slerp.
         self.interpolation = {"gripper_interpolation": self.meta.get("gripper_interpolation", "step"),
                               "rotation_interpolation": self.meta.get("rotation_interpolation", "slerp")}
-        self.index: list[tuple[int, int, int]] = []
-        self.starts: list[np.ndarray] = []  # each file's interval starts: where its history poses come from
-        for fi, name in enumerate(self.files):
-            with h5py.File(self.root / name, "r") as h:
-                keys = h["keyposes"][:]
-            intervals = sample_intervals(keys)
-            self.starts.append(np.array([s for s, _ in intervals], dtype=np.int64))
-            if self.cfg.observations == "frames":
-                self.index += [(fi, t, e) for s, e in intervals for t in range(s, e)]
-            elif self.cfg.observations == "mixed":
-                self.index += [(fi, t, e) for s, e in intervals for t in [s] * (e - s) + list(range(s, e))]
-            else:
-                self.index += [(fi, s, e) for s, e in intervals]
+        self.sample_index: SampleIndex = build_sample_index(self.root, self.files, self.cfg.observations)
         self.embeddings = {}
         for name in self.cfg.embeddings:
             path = self.root / "embeddings" / f"{name}.h5"
@@ -187,179 +166,32 @@ class EpisodeDataset(torch.utils.data.Dataset):
         # The augmentation of sample i is drawn from (seed, i, augment_round): the trainer sets the
         # round to the step number, so every step sees fresh draws and a resumed run the same ones.
         self.augment_round = 0
-        self._handles: dict[int, h5py.File] = {}  # open files, least recently used first
-        self._datasets: dict[int, dict] = {}  # their image/depth datasets (and feature-cache file)
-        self._small: dict[int, dict] = {}  # per-file vectors and camera parameters (a few kB each), kept
-        self._pid = None
-        self._max_open = self._pool_size()
-        # (file, frame) -> (rgb or None, points, features or None) (see memory_cache_gb); keyed by
-        # frame, not sample index, so that a frame several samples share ("mixed") is kept once
-        self._memory: dict[tuple[int, int], tuple] = {}
-        self._memory_bytes = 0
-        self._memory_limit = int(self.cfg.memory_cache_gb * 2**30)
+        self.reader = EpisodeReader(self.root, self.files, self.cfg.cameras, self.cfg.num_poses,
+                                    self.cfg.feature_cache, self.cfg.memory_cache_gb)
+
+    @property
+    def index(self) -> list[tuple[int, int, int]]:
+        """(file id into ``files``, observed frame, next keypose) of every sample, in sample order."""
+        return self.sample_index.samples
 
     @property
     def memory_cached(self) -> tuple[int, int]:
         """(frames, bytes) held by the memory cache."""
-        return len(self._memory), self._memory_bytes
+        return self.reader.cached()
 
     def __len__(self) -> int:
-        return len(self.index)
-
-    # Open h5 files kept at once when not all of them can be. Closing a file costs in proportion to
-    # the files open (HDF5: ~2 ms with 64 open, ~18 ms with 512), so there are two regimes: every
-    # file stays open when the descriptor limit allows it (no close ever), else a small pool.
-    # Handles are opened without a chunk cache: every chunk is one frame, read once per sample.
-    SMALL_POOL = 64
-
-    def _pool_size(self) -> int:
-        import resource
-
-        soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
-        per_file = 2 if self.cfg.feature_cache else 1
-        fits = soft == resource.RLIM_INFINITY or len(self.files) * per_file <= soft // 2
-        return max(len(self.files), 1) if fits else self.SMALL_POOL
-
-    def _file(self, fi: int) -> h5py.File:
-        """The open handle of file ``fi``; its small per-file arrays are in ``self._small[fi]``.
-
-        The small arrays (robot states, actions, stored targets, camera parameters: a few kB per
-        file) are read once and kept for the dataset's lifetime, even when the handle is closed."""
-        if self._pid != os.getpid():  # a DataLoader worker: never share h5 handles across processes
-            self._handles, self._datasets, self._pid = {}, {}, os.getpid()
-        h = self._handles.get(fi)
-        if h is not None:
-            self._handles[fi] = self._handles.pop(fi)  # most recently used last
-            return h
-        if len(self._handles) >= self._max_open:  # bound file descriptors: close the least recently used
-            self._close(next(iter(self._handles)))
-        h = self._handles[fi] = h5py.File(self.root / self.files[fi], "r", rdcc_nbytes=0)
-        handles = {}
-        for cam in self.cfg.cameras:
-            handles[f"rgb_{cam}"], handles[f"depth_{cam}"] = h[f"rgb_{cam}"], h[f"depth_{cam}"]
-        if self.cfg.feature_cache:
-            from el3dd_core.data.feature_cache import cache_path
-
-            handles["cache"] = h5py.File(cache_path(self.root, self.cfg.feature_cache, self.files[fi]), "r", rdcc_nbytes=0)
-        self._datasets[fi] = handles
-        if fi not in self._small:
-            self._small[fi] = self._read_small(h, handles)
-        return h
-
-    def _close(self, fi: int) -> None:
-        """Close file ``fi`` by its id. ``h5py.File.close()`` would first look up the file's open
-        objects; we hold none but the dataset handles dropped here, so the lookup is skipped. (The
-        close itself still costs in proportion to the files open: hence ``_pool_size``.)"""
-        data = self._datasets.pop(fi, {})
-        cache = data.pop("cache", None)
-        data.clear()
-        self._handles.pop(fi).id.close()
-        if cache is not None:
-            cache.id.close()
-
-    def _read_small(self, h: h5py.File, handles: dict) -> dict:
-        small = {"robot_obs": h["robot_obs"][:], "actions": h["actions"][:], "instruction": str(h.attrs["instruction"]),
-                 "task": str(h.attrs["task"])}
-        t = h.get("targets")
-        if t is not None and int(t.attrs["num_poses"]) == self.cfg.num_poses:  # else recomputed per sample
-            small["targets"] = {int(a): j for j, a in enumerate(t["start"][:])}
-            small["target_arrays"] = {k: t[k][:] for k in ("trajectory", "open", "abs_xyz")}
-        for cam in self.cfg.cameras:
-            small[f"K_{cam}"] = torch.from_numpy(h[f"intrinsics_{cam}"][:]).float()
-            small[f"T_{cam}"] = torch.from_numpy(h[f"T_world_cam_{cam}"][:]).float()
-        if "cache" in handles:
-            small["cache_rows"] = {int(t): j for j, t in enumerate(handles["cache"]["frames"][:])}
-        return small
-
-    def _camera(self, data: dict, small: dict, cam: str, t: int) -> tuple[torch.Tensor | None, torch.Tensor]:
-        """(rgb (3, h, w) or None when features are cached, world points (3, h, w)) of one camera."""
-        size, (lo, hi) = self.cfg.resize, self.cfg.crop
-        rgb = None if "cache" in data else prepare_rgb(data[f"rgb_{cam}"][t], size, (lo, hi))
-        depth = torch.from_numpy(data[f"depth_{cam}"][t].astype(np.float32))[None]
-        pts = lift_depth(depth, small[f"K_{cam}"][t : t + 1], small[f"T_{cam}"][t : t + 1])
-        if pts.shape[-1] != size:
-            pts = F.interpolate(pts, size=(size, size), mode="nearest")
-        return rgb, pts[0, :, lo:hi, lo:hi]
-
-    def _rescale(self, rgb: torch.Tensor, pts: torch.Tensor, rng: np.random.Generator):
-        """3DDA's augmentation: the same random rescale of RGB and points, cropped/padded back. It runs
-        at the model's input size, after the memory cache, so that an augmented hour keeps the cache
-        (a hit costs two small interpolations, which write new tensors, instead of a read, a decode and a lift)."""
-        n, _, h, w = rgb.shape
-        s = rng.uniform(*self.cfg.rescale_range)
-        nh, nw = max(8, int(round(h * s))), max(8, int(round(w * s)))
-        rgb = F.interpolate(rgb, size=(nh, nw), mode="bilinear", align_corners=False)
-        pts = F.interpolate(pts, size=(nh, nw), mode="nearest")
-        if s >= 1:
-            y, x = int(rng.integers(nh - h + 1)), int(rng.integers(nw - w + 1))
-            return rgb[..., y : y + h, x : x + w], pts[..., y : y + h, x : x + w]
-        # Reflected, as 3DDA pads: zeros would put a wall of fake points at the world's origin.
-        pad = (0, w - nw, 0, h - nh)
-        return F.pad(rgb, pad, mode="reflect"), F.pad(pts, pad, mode="reflect")
-
-    def _observation(self, data: dict, small: dict, s: int):
-        """(rgb (n_cam, 3, h, w) or None, points (n_cam, 3, h, w), cached features or None) of frame s."""
-        rgbs, ptss = zip(*(self._camera(data, small, c, s) for c in self.cfg.cameras))
-        if rgbs[0] is not None:
-            return torch.stack(rgbs), torch.stack(ptss), None
-        c, row = data["cache"], small["cache_rows"][s]
-        features = {lv: torch.stack([torch.from_numpy(c[f"{cam}/{lv}"][row]).float() for cam in self.cfg.cameras])
-                    for lv in c.attrs["levels"]}
-        return None, torch.stack(ptss), features
-
-    def _to_model_size(self, rgb, pts):
-        """Images (bilinear) and points (nearest) at ``model_image_size``, as ``DiffuserActor.prepare_inputs``
-        resizes a batch."""
-        size = self.cfg.model_image_size
-        if size is None or pts.shape[-1] == size:
-            return rgb, pts
-        pts = F.interpolate(pts, size=(size, size), mode="nearest")
-        if rgb is not None:
-            rgb = F.interpolate(rgb, size=(size, size), mode="bilinear", align_corners=False)
-        return rgb, pts
-
-    def _keep(self, key: tuple[int, int], rgb, pts, features) -> None:
-        tensors = [t for t in (rgb, pts, *(features or {}).values()) if t is not None]
-        size = sum(t.numel() * t.element_size() for t in tensors)
-        if self._memory_bytes + size <= self._memory_limit:  # no eviction: draws are uniform, so any kept set serves alike
-            self._memory[key] = (rgb, pts, features)
-            self._memory_bytes += size
+        return len(self.sample_index.samples)
 
     def __getitem__(self, i: int) -> dict:
-        fi, s, e = self.index[i]
-        self._file(fi)
-        small, data = self._small[fi], self._datasets[fi]
+        fi, s, e = self.sample_index.samples[i]
+        self.reader.file(fi)  # open, or mark as recently used, before anything is read from it
+        small = self.reader.small(fi)
         robot = small["robot_obs"]
-        kept = self._memory.get((fi, s))
-        if kept is not None and self.cfg.augment == "rescale":  # the rescale below writes new tensors: no copy needed
-            rgb, pts, features = kept
-        elif kept is not None:  # copies: a caller changing a sample in place must not change the cache
-            rgb, pts, features = (None if kept[0] is None else kept[0].clone(), kept[1].clone(),
-                                  None if kept[2] is None else {k: v.clone() for k, v in kept[2].items()})
-        else:
-            rgb, pts, features = self._observation(data, small, s)
-            rgb, pts = self._to_model_size(rgb, pts)
-            if self._memory_limit:
-                self._keep((fi, s), rgb, pts, features)
+        rgb, pts, features = self._observation(fi, s)
         if self.cfg.augment == "rescale":  # after the cache, which keeps the frame as observed
-            rgb, pts = self._rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]))
-        if "targets" in small and s in small["targets"]:  # stored by preprocess for keypose starts
-            j = small["targets"][s]
-            tg = {k: v[j] for k, v in small["target_arrays"].items()}
-            if self.cfg.rotation_target != "relative":  # preprocess stores relative rotations
-                traj = np.asarray(tg["trajectory"], dtype=np.float64)
-                turned = rotations_from_relative(traj[:, 3:], robot[s, 3:6], self.cfg.rotation_target)
-                tg = {**tg, "trajectory": np.concatenate([traj[:, :3], turned], -1)}
-        else:
-            tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source, self.cfg.rotation_target,
-                                **self.interpolation)
-        if self.cfg.rotation_target == "relative" and self.cfg.euler_convention == "intrinsic-xyz":
-            tg = {**tg, "trajectory": intrinsic_relative(np.asarray(tg["trajectory"], dtype=np.float64))}
-        frames = [s]
-        if self.cfg.history > 1:
-            before = self.starts[fi][self.starts[fi] < s][-(self.cfg.history - 1):].tolist()
-            frames = before + [s]
-            frames = [frames[0]] * (self.cfg.history - len(frames)) + frames
+            rgb, pts = rescale(rgb, pts, np.random.default_rng([self.seed, i, self.augment_round]), self.cfg.rescale_range)
+        tg = self._targets(small, s, e)
+        frames = self.sample_index.history(fi, s, self.cfg.history)
         sample = {
             "pcd": pts,
             "curr_gripper": torch.from_numpy(np.stack([gripper_state(robot[f]) for f in frames])),
@@ -386,13 +218,60 @@ class EpisodeDataset(torch.utils.data.Dataset):
                 sample[f"text_{name}_mask"] = torch.from_numpy(masks[text])
         return sample
 
+    def _observation(self, fi: int, s: int):
+        """(rgb (n_cam, 3, h, w) or None, points (n_cam, 3, h, w), cached features or None) of frame
+        ``s`` of file ``fi`` at the model's size: from the memory cache when kept there, else read
+        (and kept, within the budget)."""
+        kept = self.reader.kept(fi, s)
+        if kept is not None and self.cfg.augment == "rescale":  # the rescale writes new tensors: no copy needed
+            return kept
+        if kept is not None:  # copies: a caller changing a sample in place must not change the cache
+            rgb, pts, features = kept
+            return (None if rgb is None else rgb.clone(), pts.clone(),
+                    None if features is None else {k: v.clone() for k, v in features.items()})
+        rgb, pts, features = self._read_observation(fi, s)
+        rgb, pts = to_model_size(rgb, pts, self.cfg.model_image_size)
+        if self.reader.caching:
+            self.reader.keep(fi, s, rgb, pts, features)
+        return rgb, pts, features
+
+    def _read_observation(self, fi: int, s: int):
+        """Frame ``s`` of the open file ``fi`` read from disk, at the crop's size."""
+        small, data = self.reader.small(fi), self.reader.datasets(fi)
+        with_rgb = not self.cfg.feature_cache
+        rgbs, ptss = zip(*(camera_frame(data[f"rgb_{cam}"][s] if with_rgb else None, data[f"depth_{cam}"][s],
+                                        small[f"K_{cam}"][s : s + 1], small[f"T_{cam}"][s : s + 1],
+                                        self.cfg.resize, self.cfg.crop)
+                           for cam in self.cfg.cameras))
+        if with_rgb:
+            return torch.stack(rgbs), torch.stack(ptss), None
+        return None, torch.stack(ptss), self.reader.features(fi, s)
+
+    def _targets(self, small: dict, s: int, e: int) -> dict:
+        """trajectory, open and abs_xyz from frame ``s`` to keypose ``e``: preprocess's stored targets
+        where it stored them (keypose starts, the same ``num_poses``), else computed here."""
+        robot = small["robot_obs"]
+        if "targets" in small and s in small["targets"]:
+            j = small["targets"][s]
+            tg = {k: v[j] for k, v in small["target_arrays"].items()}
+            if self.cfg.rotation_target != "relative":  # preprocess stores relative rotations
+                traj = np.asarray(tg["trajectory"], dtype=np.float64)
+                turned = rotations_from_relative(traj[:, 3:], robot[s, 3:6], self.cfg.rotation_target)
+                tg = {**tg, "trajectory": np.concatenate([traj[:, :3], turned], -1)}
+        else:
+            tg = sample_targets(robot, s, e, self.cfg.num_poses, small["actions"], self.target_source, self.cfg.rotation_target,
+                                **self.interpolation)
+        if self.cfg.rotation_target == "relative" and self.cfg.euler_convention == "intrinsic-xyz":
+            tg = {**tg, "trajectory": intrinsic_relative(np.asarray(tg["trajectory"], dtype=np.float64))}
+        return tg
+
 
 def read_paraphrases(root: Path, embeddings: dict) -> dict[str, list[str]]:
     """task -> training sentences from ``root/paraphrases.json``, each checked to have every embedding."""
     path = root / "paraphrases.json"
     if not path.exists():
         raise DataError(f"{path}: missing (datasets preprocessed by older versions have none); run el3dd "
-                        f"preprocess again with the same --out, which only adds it, or use --instructions recorded")
+                        f"preprocess again with the same --out, which only adds it, or train with instructions recorded (--set instructions=recorded)")
     try:
         tasks = json.loads(path.read_text())["tasks"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:

@@ -1,7 +1,8 @@
 """``el3dd preprocess``: a CALVIN split -> one h5 file per annotated segment + meta.json.
 
 One code path for real CALVIN data and ``collect`` output. Camera parameters come from CALVIN's
-fixed static camera and the rigid gripper camera (``sim/cameras.py``), so no simulator is needed.
+fixed static camera and the rigid gripper camera (``calvin_scene.py``; the gripper camera's pose
+from robot_obs: ``sim/cameras.py``), so no simulator is needed.
 The schema is documented in ``docs/data-format.md``; ``SCHEMA_VERSION`` changes with it.
 """
 
@@ -20,8 +21,9 @@ from el3dd_core.data.embeddings import embedding_file, write_embeddings
 from el3dd_core.data.calvin_split import DataError, Segment, check_task, read_frame, read_segments, resolve_split, scene_of
 from el3dd_core.geometry.trajectory import (GRIPPER_INTERPOLATIONS, KEYPOSE_RULES, KEYPOSE_STARTS, ROTATION_INTERPOLATIONS,
                                             TARGET_SOURCES, keyposes, sample_intervals, sample_targets)
+from el3dd_core.calvin_scene import GRIPPER, STATIC, STATIC_T_WORLD_CAM
 from el3dd_core.io import atomic_path, write_json
-from el3dd_core.sim import cameras as C
+from el3dd_core.sim.cameras import gripper_pose
 
 SCHEMA_VERSION = 1
 IMAGE_KEYS = ("rgb_static", "rgb_gripper", "depth_static", "depth_gripper")
@@ -111,10 +113,10 @@ def write_segment(split_dir: Path, dst: Path, seg: Segment, cfg: PreprocessConfi
     robot = stack["robot_obs"]
     keys = keyposes(robot[:, :3], robot[:, 14] > 0, start=cfg.keypose_start, rule=cfg.keypose_rule)
     t = len(frames)
-    static_K = np.broadcast_to(C.STATIC.intrinsics, (t, 3, 3))
-    gripper_K = np.broadcast_to(C.GRIPPER.intrinsics, (t, 3, 3))
-    static_T = np.broadcast_to(C.STATIC_T_WORLD_CAM, (t, 4, 4))
-    gripper_T = np.stack([C.gripper_pose(r) for r in robot])
+    static_K = np.broadcast_to(STATIC.intrinsics, (t, 3, 3))
+    gripper_K = np.broadcast_to(GRIPPER.intrinsics, (t, 3, 3))
+    static_T = np.broadcast_to(STATIC_T_WORLD_CAM, (t, 4, 4))
+    gripper_T = np.stack([gripper_pose(r) for r in robot])
     comp = None if cfg.compression == "none" else cfg.compression
     out = episode_path(dst, seg)
     with atomic_path(out, ".h5") as tmp:

@@ -35,7 +35,7 @@ class PolicyAgent:
 
     def __init__(self, path: str | Path, env_cameras: tuple[str, ...], replan_every: int | None = None,
                  inference_steps: int | None = None, inference: str = "eager", candidates: int = 1,
-                 plan_pace: float | None = None, sampler: str | None = None, device: str = "cpu"):
+                 plan_pace: float | str | None = "policy", sampler: str | None = None, device: str = "cpu"):
         from el3dd_core.policy.inference import Policy
         from el3dd_core.policy.modeling import CheckpointError
 
@@ -146,7 +146,7 @@ def resolve_policy_path(path: str | Path) -> Path:
 
 
 def make_agent(spec: str, env, replan_every: int | None = None, inference_steps: int | None = None,
-               inference: str = "eager", candidates: int = 1, plan_pace: float | None = None,
+               inference: str = "eager", candidates: int = 1, plan_pace: float | str | None = "policy",
                sampler: str | None = None, device: str = "cpu"):
     """``spec``: expert | random | zero | a policy folder (run on ``device``)."""
     if spec == "expert":

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from el3dd_core.calvin_scene import CALVIN_SPOTS
 from el3dd_core.evaluation.env_base import EnvError
-from el3dd_core.tasks.symbolic import CALVIN_SPOTS
 
 INSTALL_HINT = ("calvin_env is not installed: clone https://github.com/mees/calvin_env, then "
                 "pip install numpy pybullet scipy hydra-core hydra-colorlog gym opencv-python-headless gitpython "

@@ -10,7 +10,7 @@ from typing import Protocol
 
 import numpy as np
 
-from el3dd_core.tasks.symbolic import SceneSpots
+from el3dd_core.calvin_scene import SceneSpots
 
 
 class EnvError(ValueError):

@@ -37,8 +37,9 @@ class EvalConfig:
     candidates: plans sampled per planning step; the medoid is executed (1: one sample, as 3DDA).
     inference: "eager" or "compiled" (``torch.compile`` of the denoiser: ~30 s to compile per
         worker, then faster steps; results match eager to rounding).
-    plan_pace: metres per env step at which a plan's poses are executed (None: one pose per step,
-        3DDA); see ``policy.pacing.paced_indices``.
+    plan_pace: metres per env step at which a plan's poses are executed: "policy" (the default: the
+        policy's own, ``PolicyConfig.plan_pace``; the desk-cpu preset's is 0.012), None (one pose per
+        step, as 3DDA) or a distance; see ``policy.pacing.paced_indices``.
     sampler: the reverse diffusion process (None: the policy's own, DDPM; "ddpm", "ddim", or
         "ddim-zero": DDIM from zero noise, one deterministic plan per observation); see
         ``diffusion.scheduler.inference_scheduler``.
@@ -63,7 +64,7 @@ class EvalConfig:
     candidates: int = 1
     inference: str = "eager"
     seed: int = 0
-    plan_pace: float | None = None
+    plan_pace: float | str | None = "policy"
     sampler: str | None = None
     device: str = "cpu"
     instructions: str = "calvin"
@@ -79,8 +80,8 @@ class EvalConfig:
             raise ValueError(f"chains must be in 1..1000 (CALVIN's protocol), got {self.chains}")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
-        if self.plan_pace is not None and not self.plan_pace > 0:
-            raise ValueError(f"--plan-pace must be a positive distance per step in metres, got {self.plan_pace}")
+        if self.plan_pace != "policy" and self.plan_pace is not None and (isinstance(self.plan_pace, str) or not self.plan_pace > 0):
+            raise ValueError(f"--plan-pace must be 'policy', 'none' or a positive distance per step in metres, got {self.plan_pace!r}")
         from el3dd_core.diffusion.scheduler import SAMPLERS
 
         if self.sampler is not None and self.sampler not in SAMPLERS:
@@ -106,6 +107,22 @@ class EvalConfig:
         if bad:
             raise ValueError(f"recorded chain(s) {bad} outside 0..{self.chains - 1}")
 
+    def resolved_plan_pace(self) -> float | None:
+        """The pace the plans run at: "policy" read from the policy's config (None for the reference
+        agents, which have no plans, and for a folder that is not a policy: the agent reports that)."""
+        if self.plan_pace != "policy":
+            return None if self.policy in REFERENCE_AGENTS else self.plan_pace
+        if self.policy in REFERENCE_AGENTS:
+            return None
+        from el3dd_core.evaluation.agents import AgentError, resolve_policy_path
+
+        try:
+            raw = json.loads((resolve_policy_path(self.policy) / "config.json").read_text())
+        except (AgentError, OSError, ValueError):
+            return None
+        pace = raw.get("plan_pace") if isinstance(raw, dict) else None
+        return float(pace) if isinstance(pace, (int, float)) and pace > 0 else None
+
     def pinned(self) -> dict:
         """What must match to resume or merge: everything that changes a chain's result. The shard
         is not part of it, so the shards of one evaluation may share a folder (as torchrun ranks do)."""
@@ -116,7 +133,8 @@ class EvalConfig:
             d.pop("inference")
         if self.candidates == 1:
             d.pop("candidates")
-        if self.plan_pace is None:
+        d["plan_pace"] = self.resolved_plan_pace()
+        if d["plan_pace"] is None:
             d.pop("plan_pace")
         if self.sampler is None:
             d.pop("sampler")

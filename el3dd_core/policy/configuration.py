@@ -1,6 +1,6 @@
 """Typed policy configuration with presets (``3dda-calvin``: the reference sizes; ``desk-cpu``: small).
 
-``desk-cpu`` uses the ``patch`` backbone (older versions of the preset used ``cnn``: ``--backbone cnn``
+``desk-cpu`` uses the ``patch`` backbone (older versions of the preset used ``cnn``: ``--set policy.backbone=cnn``
 reproduces their desk runs); docs/policy.md says why.
 """
 
@@ -11,7 +11,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from el3dd_core.diffusion.scheduler import SchedulerConfig
-from el3dd_core.geometry.bounds import CALVIN_REL_BOUNDS, DESK_REL_BOUNDS
+from el3dd_core.calvin_scene import CALVIN_REL_BOUNDS
+from el3dd_core.geometry.bounds import DESK_REL_BOUNDS
 from el3dd_core.geometry.trajectory import ROTATION_TARGETS
 
 BACKBONES = ("clip_rn50", "lseg", "cnn", "patch")
@@ -136,6 +137,13 @@ class PolicyConfig:
         "compact", as they were trained.
     history: how many gripper poses the proprio queries read (3DDA's ``nhist``; its CALVIN script
         uses 3: the current pose and the two before it). "3dda" layout only.
+    plan_pace: metres per env step at which ``Policy.select_action`` (and so ``el3dd evaluate``) executes a
+        plan: as many of its poses as its path needs (``policy.pacing.paced_indices``); None executes
+        every pose, one per step, as 3DDA. Why a pace: a desk plan's 19 poses span a keypose interval of
+        the expert's, which moved at about 0.012 m a step, and one pose per step made the desk policies
+        creep (measured on the desk: 23 % -> 49 % success@1 for one policy; docs/benchmarks.md, 'Desk
+        quality'). The ``desk-cpu`` preset paces at 0.012; ``3dda-calvin`` keeps 3DDA's one pose per step.
+        Configs saved before the field existed load with None, as they were evaluated by default.
     latent_position: where latent tokens sit for the rotary relative attention (they have no
         xyz of their own): "gripper" (the current gripper) or "center" (the middle of
         ``position_bounds``).
@@ -181,6 +189,7 @@ class PolicyConfig:
     layout: str = "3dda"
     history: int = 1
     euler_convention: str = "intrinsic-xyz"
+    plan_pace: float | None = None
 
     def __post_init__(self):
         if isinstance(self.position_scheduler, dict):
@@ -246,6 +255,8 @@ class PolicyConfig:
                              f"got {self.euler_convention!r}")
         if self.history < 1:
             raise ValueError(f"history must be >= 1, got {self.history}")
+        if self.plan_pace is not None and not self.plan_pace > 0:
+            raise ValueError(f"plan_pace must be a positive distance per step in metres or None, got {self.plan_pace}")
         if self.layout == "3dda":
             if self.value_position != "none" or self.fps_update != "per-step":
                 raise ValueError("the '3dda' layout has 3DDA's attention only: value_position 'relative' and "
@@ -299,6 +310,7 @@ PRESETS = {
         fps_update="per-observation",  # the desk's best hour over two training seeds
         # the level hand: better than "relative" at three of four training seeds and on their mean
         rotation_target="yaw-relative",
+        plan_pace=0.012,  # the desk expert's pace (see the field)
     ),
 }
 

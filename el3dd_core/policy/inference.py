@@ -37,6 +37,15 @@ from el3dd_core.sim import cameras as C
 INFERENCE_MODES = ("eager", "compiled")
 
 
+def resolve_plan_pace(plan_pace: float | str | None, cfg) -> float | None:
+    """``plan_pace`` as metres per step or None: "policy" reads the policy config's own (``cfg.plan_pace``)."""
+    if plan_pace == "policy":
+        return cfg.plan_pace
+    if isinstance(plan_pace, str) or (plan_pace is not None and not plan_pace > 0):
+        raise ValueError(f"plan_pace must be 'policy', None or a positive distance per step in metres, got {plan_pace!r}")
+    return plan_pace
+
+
 class Policy:
     """``inference``: "eager", or "compiled" (the denoiser's forward through ``torch.compile``: the
     first prediction compiles, about 30 s on 2 cores; then each step runs 1.25-1.4x faster on CPU,
@@ -50,12 +59,13 @@ class Policy:
     sampled per planning step, the medoid executed. ``sampler``: None (the policy's own scheduler),
     "ddpm", "ddim" or "ddim-zero". ``replan_every``: poses of a plan executed before planning again
     (None: all of them). ``plan_pace``: metres per env step at which a plan's poses are executed
-    (None: one pose per step, as 3DDA; ``el3dd_core.policy.pacing.paced_indices``)."""
+    ("policy": the policy's own, ``PolicyConfig.plan_pace``; None: one pose per step, as 3DDA;
+    ``el3dd_core.policy.pacing.paced_indices``)."""
 
     def __init__(self, model: DiffuserActor, processor: dict, text_encoder=None, inference: str = "eager",
                  device: str | None = None, *, inference_steps: int | None = None, candidates: int = 1,
-                 sampler: str | None = None, replan_every: int | None = None, plan_pace: float | None = None,
-                 path: str | Path | None = None):
+                 sampler: str | None = None, replan_every: int | None = None,
+                 plan_pace: float | str | None = "policy", path: str | Path | None = None):
         from el3dd_core.diffusion.scheduler import SAMPLERS
 
         if inference not in INFERENCE_MODES:
@@ -69,8 +79,7 @@ class Policy:
         horizon = model.cfg.num_poses
         if replan_every is not None and not 1 <= replan_every <= horizon:
             raise ValueError(f"replan_every must be in 1..{horizon} (the policy plans {horizon} poses)")
-        if plan_pace is not None and not plan_pace > 0:
-            raise ValueError(f"plan_pace must be a positive distance per step in metres, got {plan_pace}")
+        plan_pace = resolve_plan_pace(plan_pace, model.cfg)
         self.model = (model if device is None else model.to(resolve_device(device))).eval()
         if inference == "compiled":
             self.model.denoiser.forward = torch.compile(self.model.denoiser.forward, dynamic=False)
@@ -92,7 +101,7 @@ class Policy:
     @classmethod
     def from_pretrained(cls, path: str | Path, text_encoder=None, inference: str = "eager", device: str = "cpu",
                         *, inference_steps: int | None = None, candidates: int = 1, sampler: str | None = None,
-                        replan_every: int | None = None, plan_pace: float | None = None) -> "Policy":
+                        replan_every: int | None = None, plan_pace: float | str | None = "policy") -> "Policy":
         """``path``: a policy folder, or a ``train-ldm`` run folder: its EMA weights (``final_ema``) when
         the run trained with them, else ``final`` (``el3dd_core.policy.folders.policy_folder``)."""
         path = policy_folder(path)

@@ -28,3 +28,17 @@ def paced_indices(tcp: np.ndarray, xyz: np.ndarray, euler: np.ndarray, pace: flo
     angle = float((rots[1:] * rots[:-1].inv()).magnitude().sum())
     k = int(min(n, max(1, np.ceil(length / pace), np.ceil(angle / (pace * RAD_PER_METRE)))))
     return [int(round(i)) - 1 for i in np.linspace(n / k, n, k)]
+
+
+def parse_plan_pace(text: str) -> float | str | None:
+    """``--plan-pace``'s text: "policy" (the policy's own pace), "none" (every pose, one per step) or
+    metres per step. A ValueError names what was given."""
+    if text in ("policy", "none"):
+        return None if text == "none" else text
+    try:
+        pace = float(text)
+    except ValueError:
+        pace = float("nan")
+    if not pace > 0:
+        raise ValueError(f"--plan-pace must be 'policy', 'none' or a positive distance per step in metres, got {text!r}")
+    return pace

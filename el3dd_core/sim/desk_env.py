@@ -13,6 +13,7 @@ from typing import Iterable
 import numpy as np
 import pybullet as pb
 
+from el3dd_core.calvin_scene import CAMERAS, STATIC_T_WORLD_CAM
 from el3dd_core.sim import cameras as C
 from el3dd_core.sim import layout as L
 from el3dd_core.sim.scene import ARM_JOINTS, FINGER_JOINTS, TCP_LINK, build_desk
@@ -60,8 +61,8 @@ class DeskEnv:
     def _check_cameras(render: Iterable[str]) -> tuple[str, ...]:
         names = tuple(render)
         for n in names:
-            if n not in C.CAMERAS:
-                raise ValueError(f"unknown camera {n!r}; the desk has {sorted(C.CAMERAS)}")
+            if n not in CAMERAS:
+                raise ValueError(f"unknown camera {n!r}; the desk has {sorted(CAMERAS)}")
         return names
 
     def close(self) -> None:
@@ -169,10 +170,10 @@ class DeskEnv:
 
     def camera_poses(self, robot_obs: np.ndarray | None = None) -> dict[str, np.ndarray]:
         robot_obs = self.robot_obs() if robot_obs is None else robot_obs
-        return {"static": C.STATIC_T_WORLD_CAM.copy(), "gripper": C.gripper_pose(robot_obs)}
+        return {"static": STATIC_T_WORLD_CAM.copy(), "gripper": C.gripper_pose(robot_obs)}
 
     def render_camera(self, name: str, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        spec = C.CAMERAS[name]
+        spec = CAMERAS[name]
         _, _, rgba, zbuf, _ = pb.getCameraImage(
             spec.width, spec.height, viewMatrix=C.pose_to_view(T_world_cam), projectionMatrix=spec.projection_matrix(),
             renderer=pb.ER_TINY_RENDERER, flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client,
@@ -192,9 +193,9 @@ class DeskEnv:
             rgb_obs[f"rgb_{name}"] = rgb
             depth_obs[f"depth_{name}"] = depth
         cameras = {
-            n: {"intrinsics": C.CAMERAS[n].intrinsics, "T_world_cam": poses[n], "width": C.CAMERAS[n].width,
-                "height": C.CAMERAS[n].height, "fov": C.CAMERAS[n].fov_deg, "near": C.CAMERAS[n].near, "far": C.CAMERAS[n].far}
-            for n in C.CAMERAS
+            n: {"intrinsics": CAMERAS[n].intrinsics, "T_world_cam": poses[n], "width": CAMERAS[n].width,
+                "height": CAMERAS[n].height, "fov": CAMERAS[n].fov_deg, "near": CAMERAS[n].near, "far": CAMERAS[n].far}
+            for n in CAMERAS
         }
         return {"rgb_obs": rgb_obs, "depth_obs": depth_obs, "robot_obs": robot_obs, "scene_obs": self.scene_obs(), "cameras": cameras}
 

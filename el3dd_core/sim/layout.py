@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from el3dd_core.tasks.symbolic import SceneSpots
+from el3dd_core.calvin_scene import SceneSpots
 
 ROBOT_BASE_POS = (-0.34, -0.46, 0.24)
 ROBOT_INITIAL_JOINTS = (-1.21779206, 1.03987646, 2.11978261, -2.34205014, -0.87015947, 1.64119353, 0.55344866)

@@ -16,6 +16,8 @@ from typing import Iterator
 
 import numpy as np
 
+from el3dd_core.calvin_scene import CALVIN_SPOTS, SceneSpots
+
 BLOCKS = ("red_block", "blue_block", "pink_block")
 COLORS = ("red", "blue", "pink")
 
@@ -298,31 +300,6 @@ def state_hash(state: dict) -> int:
     """CALVIN's per-state seed: pyhash fnv1_32 of ``str(state.values())`` (UTF-16-LE, seed 0), the values
     taken in CALVIN's key order whatever the order of ``state`` (``calvin_ordered``)."""
     return fnv1_32(str(calvin_ordered(state).values()).encode("utf-16-le"))
-
-
-@dataclass(frozen=True)
-class SceneSpots:
-    """Where the symbolic state puts things, in a scene's own coordinates."""
-
-    neutral_robot_obs: tuple[float, ...]
-    block_table: tuple[tuple[float, float, float], tuple[float, float, float]]
-    block_slider_left: tuple[float, float, float]
-    block_slider_right: tuple[float, float, float]
-    slider_left_value: float = 0.28
-    drawer_open_value: float = 0.22
-    switch_on_value: float = 0.088
-    block_yaw_range: tuple[float, float] = (np.pi / 2 - np.pi / 8, np.pi / 2 + np.pi / 8)
-
-
-CALVIN_SPOTS = SceneSpots(
-    neutral_robot_obs=(
-        0.02586889, -0.2313129, 0.5712808, 3.09045411, -0.02908596, 1.50013585, 0.07999963,
-        -1.21779124, 1.03987629, 2.11978254, -2.34205014, -0.87015899, 1.64119093, 0.55344928, 1.0,
-    ),
-    block_table=((5.00000896e-02, -1.20000177e-01, 4.59990009e-01), (2.29995412e-01, -1.19995140e-01, 4.59990010e-01)),
-    block_slider_left=(-2.40851662e-01, 9.24044687e-02, 4.60990009e-01),
-    block_slider_right=(7.03416330e-02, 9.24044687e-02, 4.60990009e-01),
-)
 
 
 def state_to_scene_obs(state: dict, spots: SceneSpots = CALVIN_SPOTS) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,9 @@
-"""``TrainConfig``: the options of a ``train-ldm`` run, and what each preset's training leaves open.
+"""``TrainConfig``: the options of a ``train-ldm`` run.
 
-Its own module so that the training steps (``loop.py``) and the entry point (``train_policy.py``) both
-read it without importing each other.
+The field defaults are 3DDA's reference training; a named recipe's values (``el3dd_core.recipes``:
+``recipe("desk-cpu").train_config()``) are what the command line, the demo and the benchmarks train
+with. Its own module so that the training steps (``loop.py``) and the entry point (``train_policy.py``)
+both read it without importing each other.
 """
 
 from __future__ import annotations
@@ -14,20 +16,16 @@ from el3dd_core.policy.configuration import preset
 from el3dd_core.training.checkpoint import DECAY_EXEMPTIONS
 
 COMPILE_MODES = ("eager", "compiled")
-# What a preset's training does where the config leaves it open (None). ``3dda-calvin`` follows 3DDA's
-# CALVIN script: rescale augmentation (its image_rescale 0.75-1.25), no weight decay on biases, and
-# planned positions clipped to the data's action bounds at evaluation. ``desk-cpu``: as its hours ran.
-PRESET_TRAINING = {
-    "3dda-calvin": {"augment": "rescale", "weight_decay_exempt": "biases", "clip_actions": True},
-    "desk-cpu": {"augment": "none", "weight_decay_exempt": "none", "clip_actions": False},
-}
 
 
 @dataclass
 class TrainConfig:
     """lr/weight_decay: AdamW's peak learning rate and weight decay.
+    preset: the policy preset trained (``policy.configuration.PRESETS``).
+    recipe: the recipe these options came from (``el3dd_core.recipes``), recorded in the run; None for
+        options put together by hand.
     weight_decay_exempt: "none" (every weight decays) or "biases" (3DDA's rule, ``make_optimizer``).
-    augment / weight_decay_exempt / clip_actions: None = the preset's (``PRESET_TRAINING``).
+    augment: "none" or "rescale" (3DDA's joint rescale of RGB and points, x0.75-1.25).
     clip_actions: the policy's processor gets the training data's action bounds, and its planned
         positions are clipped to them at evaluation (3DDA's evaluation clips to CALVIN's).
     lr_schedule: "constant" (3DDA's reference) or "cosine": from ``lr`` down to 0 at step ``steps``.
@@ -77,8 +75,9 @@ class TrainConfig:
     """
 
     preset: str = "desk-cpu"
-    weight_decay_exempt: str | None = None
-    clip_actions: bool | None = None
+    recipe: str | None = None
+    weight_decay_exempt: str = "none"
+    clip_actions: bool = False
     steps: int = 1000
     batch_size: int = 8
     lr: float = 3e-4
@@ -92,7 +91,7 @@ class TrainConfig:
     val_samples: int = 16
     seed: int = 0
     text_embedding: str | None = None
-    augment: str | None = None
+    augment: str = "none"
     components: tuple[str, ...] = ()
     sbert_embedding: str | None = None
     vae: str | None = None
@@ -107,15 +106,12 @@ class TrainConfig:
     device: str = "auto"
 
     def __post_init__(self):
-        for name, value in PRESET_TRAINING.get(self.preset, PRESET_TRAINING["desk-cpu"]).items():
-            if getattr(self, name) is None:
-                setattr(self, name, value)
         check_device_name(self.device)
         if self.compile not in COMPILE_MODES:
             raise ValueError(f"compile must be one of {', '.join(map(repr, COMPILE_MODES))}, got {self.compile!r}")
         if self.noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
-        if self.weight_decay_exempt is not None and self.weight_decay_exempt not in DECAY_EXEMPTIONS:
+        if self.weight_decay_exempt not in DECAY_EXEMPTIONS:
             raise ValueError(f"weight_decay_exempt must be one of {', '.join(DECAY_EXEMPTIONS)}, "
                              f"got {self.weight_decay_exempt!r}")
         if not 0 <= self.instruction_noise <= 2:
@@ -124,6 +120,10 @@ class TrainConfig:
             raise ValueError(f"instructions must be one of {', '.join(INSTRUCTIONS)}; got {self.instructions!r}")
         if self.memory_cache_gb < 0:
             raise ValueError(f"memory_cache_gb must be >= 0, got {self.memory_cache_gb}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"max_minutes must be positive or None (no budget), got {self.max_minutes}")
+        if self.checkpoint_every < 0 or self.val_every < 0:
+            raise ValueError("checkpoint_every and val_every must be >= 0 (0 disables)")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
         if self.lr <= 0:

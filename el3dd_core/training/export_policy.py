@@ -2,7 +2,7 @@
 ``el3dd evaluate`` and ``el3dd visualize --policy`` load.
 
 Why: train-ldm writes a loadable policy only at the end of a run (``final``, and ``final_ema`` with
-``--ema``). An intermediate checkpoint, or a run stopped before its end, holds the same weights in
+``ema_decay``). An intermediate checkpoint, or a run stopped before its end, holds the same weights in
 ``RUN/checkpoints/step_N`` but not the processor (what turns an observation and a sentence into the
 model's inputs). Which checkpoint closes the loop best is a question a user asks (the last weights of a
 desk hour jump from one checkpoint to the next: docs/policy.md, 'Training'), and it needs this.
@@ -96,7 +96,7 @@ def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema")
     if weights == "ema":
         ema_file = ckpt / "ema.safetensors"
         if not ema_file.exists():
-            raise ExportError(f"{ckpt}: has no ema.safetensors (the run was trained without --ema); use --weights last")
+            raise ExportError(f"{ckpt}: has no ema.safetensors (the run was trained without the EMA, ema_decay 0); use --weights last")
         try:
             ema = load_file(str(ema_file))
         except (SafetensorError, OSError) as e:

@@ -233,8 +233,8 @@ def build_model(data: Path, cfg: TrainConfig, pcfg: PolicyConfig, d: RunData, de
             raise ValueError(f"{cfg.vae}: the VAE encodes {vae.cfg.num_poses} poses, the data has {pcfg.num_poses}")
         if vae.cfg.rotation_target != pcfg.rotation_target:
             raise ValueError(f"{cfg.vae}: the VAE was trained on {vae.cfg.rotation_target} rotations, the policy's "
-                             f"--rotation-target is {pcfg.rotation_target}; pass --rotation-target {vae.cfg.rotation_target}, or a VAE "
-                             f"trained with train-vae --rotation-target {pcfg.rotation_target}")
+                             f"rotation_target is {pcfg.rotation_target}; pass --set policy.rotation_target={vae.cfg.rotation_target}, or a VAE "
+                             f"trained with train-vae --set vae.rotation_target={pcfg.rotation_target}")
         pcfg.diffusion, pcfg.vae = "latent", vae.cfg.to_dict()
     torch.manual_seed(cfg.seed)
     model = DiffuserActor(pcfg)
@@ -283,9 +283,11 @@ def resume_or_start(data: Path, run: Path, ckpt: Path | None, cfg: TrainConfig, 
         raw = json.loads((ckpt / "config.json").read_text())
         raw.pop("architecture", None)
         saved = PolicyConfig.from_dict(raw)
-        if saved.differences(pcfg):  # e.g. a run started before a default changed
+        # plan_pace only says how plans are executed: a run started before the field resumes with today's
+        differ = [d for d in saved.differences(pcfg) if not d.startswith("plan_pace:")]
+        if differ:  # e.g. a run started before a default changed
             raise ValueError(f"{ckpt}: this run was trained with another policy config "
-                             f"({'; '.join(saved.differences(pcfg))}); resume with the options it was started with")
+                             f"({'; '.join(differ)}); resume with the options it was started with")
         model.load_state_dict(load_file(str(ckpt / "model.safetensors")), strict=True)
         load_optimizer(opt, model, ckpt)
         if ema is not None and (ckpt / "ema.safetensors").exists():

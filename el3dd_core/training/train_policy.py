@@ -34,7 +34,7 @@ from el3dd_core.training.loop import (  # noqa: F401
     validate,
 )
 
-from el3dd_core.training.config import COMPILE_MODES, PRESET_TRAINING, TrainConfig  # noqa: F401
+from el3dd_core.training.config import COMPILE_MODES, TrainConfig  # noqa: F401
 
 
 def unfinished_schedule(cfg: TrainConfig, step: int) -> str | None:

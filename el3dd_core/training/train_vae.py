@@ -37,7 +37,8 @@ from el3dd_core.vae.modeling import TrajectoryVAE
 class VAETrainConfig:
     """AdamW with a cosine decay of the learning rate from ``lr`` to 0 over ``steps`` (computed
     from the step index, so resuming continues the same schedule). ``device``: as train-ldm's
-    (``el3dd_core.devices``); the batches and the noise are drawn on the CPU and moved."""
+    (``el3dd_core.devices``); the batches and the noise are drawn on the CPU and moved. ``recipe``: the
+    recipe these options came from (``el3dd_core.recipes``), recorded in the run; None when by hand."""
 
     steps: int = 4000
     batch_size: int = 64
@@ -47,8 +48,9 @@ class VAETrainConfig:
     val_every: int = 500
     val_fraction: float = 0.1
     seed: int = 0
-    observations: str = "keyposes"  # whose trajectories: the policy's --observations (data.dataset)
+    observations: str = "keyposes"  # whose trajectories: the policy's observations (data.dataset)
     device: str = "auto"
+    recipe: str | None = None
 
     def __post_init__(self):
         check_device_name(self.device)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from el3dd_core.data.dataset import lift_depth
+from el3dd_core.data.transforms import lift_depth
 from el3dd_core.visualization.sources import CAMERAS, Episode
 
 ROBOT_NAMES = ["tcp_x", "tcp_y", "tcp_z", "tcp_ex", "tcp_ey", "tcp_ez", "gripper_width"] + \

@@ -3,7 +3,7 @@
 Three sources: a preprocessed el3dd episode (``ann_*.h5``), a CALVIN npz split folder (real
 CALVIN or a ``collect`` output; ``episode`` picks the annotated segment), and a chain recorded by
 ``el3dd evaluate --record``. Frames are read lazily; camera geometry comes from the file when
-it has it, else from CALVIN's fixed static camera and rigid gripper camera (``sim/cameras.py``).
+it has it, else from CALVIN's fixed static camera and rigid gripper camera (``calvin_scene.py``).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from el3dd_core import calvin_scene
 from el3dd_core.geometry.trajectory import keyposes
 from el3dd_core.sim import cameras as C
 
@@ -48,8 +49,8 @@ class Episode:
 
 
 def _fixed_geometry(cam: str, robot_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    T = C.STATIC_T_WORLD_CAM if cam == "static" else C.gripper_pose(robot_obs)
-    return C.CAMERAS[cam].intrinsics, T
+    T = calvin_scene.STATIC_T_WORLD_CAM if cam == "static" else C.gripper_pose(robot_obs)
+    return calvin_scene.CAMERAS[cam].intrinsics, T
 
 
 def _open_h5(path: Path):
