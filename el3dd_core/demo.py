@@ -112,7 +112,9 @@ def started_training(run: Path, fresh):
 
 
 def sentence_encoder() -> tuple[object, str]:
-    """The paper's all-mpnet-base-v2 when it is on this machine, else the packaged MiniLM, and why."""
+    """The paper's all-mpnet-base-v2 when it is on this machine (the hub's cache, or its registry wheels:
+    ``encoders.paper_sbert``), else the packaged MiniLM, and why."""
+    from el3dd_core.encoders import paper_sbert
     from el3dd_core.encoders.text import EncoderError, load_sbert
 
     try:
@@ -124,6 +126,11 @@ def sentence_encoder() -> tuple[object, str]:
     if isinstance(cached, str):
         try:
             return load_sbert(PAPER_SBERT), f"S-BERT: {PAPER_SBERT} (the paper's)"
+        except EncoderError:
+            pass
+    if paper_sbert.available():
+        try:
+            return load_sbert("mpnet"), f"S-BERT: {PAPER_SBERT} (the paper's, from its registry wheels)"
         except EncoderError:
             pass
     return load_sbert("minilm"), (f"S-BERT: {PAPER_SBERT} is not available offline; using the packaged "

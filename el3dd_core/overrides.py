@@ -5,6 +5,8 @@ config: ``policy.proprio``, ``policy.latent_scheduler.prediction_type``, ``vae.l
 is read by the field's declared type: ``int``, ``float``, ``bool`` (true/false), ``str``, a tuple (a
 comma list), and ``null`` for a field that may be None. Why types from the dataclass and not JSON alone:
 ``--set augment=none`` means the string "none", while ``--set max_minutes=null`` means no budget.
+A group of fields whose class offers ``named`` (``SchedulerConfig``) also takes a name:
+``--set policy.latent_scheduler=epsilon-linear``.
 
 An unknown name or a value the type cannot take is a one-line ``ValueError`` naming it; the
 dataclass's own ``__post_init__`` then checks the value's range and its fit with the other fields.
@@ -132,8 +134,15 @@ def apply(target, overrides: dict[str, Any], prefix: str = "", fixed: dict[str, 
         else:
             current = getattr(target, head)
             if dataclasses.is_dataclass(current):
-                raise ValueError(f"{full} is a group of fields: set {full}.FIELD")
-            changes[head] = _coerce(full, value, hints[head])
+                named = getattr(type(current), "named", None)
+                if named is None or not isinstance(value, str):
+                    raise ValueError(f"{full} is a group of fields: set {full}.FIELD")
+                try:  # a named group (e.g. policy.latent_scheduler=epsilon-linear)
+                    changes[head] = named(value)
+                except ValueError as e:
+                    raise ValueError(f"{full}: {e}") from None
+            else:
+                changes[head] = _coerce(full, value, hints[head])
     for head, sub in nested.items():
         changes[head] = apply(getattr(target, head), sub, prefix=f"{prefix}{head}.")
     try:

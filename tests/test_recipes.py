@@ -121,3 +121,44 @@ def test_train_ldm_shows_at_most_15_options_and_recipe_prints_every_field():
     assert shown["policy"]["plan_pace"] == 0.012 and shown["vae_training"]["observations"] == "mixed"
     res = CliRunner().invoke(app, ["recipe", "huge"])
     assert res.exit_code == 1 and "unknown recipe 'huge'" in res.output
+
+
+def test_the_papers_epsilon_objective_is_a_named_latent_schedule(desk_h5, tmp_path):
+    from el3dd_core.diffusion.scheduler import NoiseScheduler, SchedulerConfig
+    from el3dd_core.policy.configuration import PolicyConfig
+    from el3dd_core.training.train_policy import train
+
+    _, p = train_ldm_configs("desk-cpu", overrides={"policy.latent_scheduler": "epsilon-linear"})
+    s = p.latent_scheduler
+    assert (s.prediction_type, s.beta_schedule, s.beta_end, s.clip_sample_range) == ("epsilon", "linear", 0.3, 4.0)
+    abar = NoiseScheduler(s).alphas_cumprod
+    assert 0.01 < float(abar[-1]) < 0.02  # near pure noise, yet sqrt(abar) 0.12: no division by almost 0
+    assert float(NoiseScheduler(SchedulerConfig.named("sample-cosine")).alphas_cumprod[-1]) < 1e-5
+    assert SchedulerConfig.named("sample-cosine") == recipe("desk-cpu").policy_config().latent_scheduler  # the default
+    with pytest.raises(ValueError, match="policy.latent_scheduler: unknown schedule 'cosine'; named schedules: sample-cosine, epsilon-linear"):
+        train_ldm_configs("desk-cpu", overrides={"policy.latent_scheduler": "cosine"})
+    # a tiny latent policy trains with it and plans finite poses
+    import numpy as np
+    import torch
+
+    from el3dd_core.policy.inference import Policy
+    from el3dd_core.sim.desk_env import DeskEnv
+    from el3dd_core.training.train_vae import VAETrainConfig, train_vae
+    from el3dd_core.vae.configuration import VAEConfig
+    from conftest import TINY_POLICY
+
+    train_vae(desk_h5, tmp_path / "vae", VAETrainConfig(steps=3, batch_size=8, checkpoint_every=0, val_every=0, val_fraction=0.0),
+              VAEConfig(width=32, num_layers=1))
+    tcfg = recipe("desk-cpu").train_config(steps=2, batch_size=2, checkpoint_every=0, val_every=0, val_fraction=0.0,
+                                           noise_draws=2, memory_cache_gb=0.0, vae=str(tmp_path / "vae"))
+    pcfg = PolicyConfig(**{**TINY_POLICY, "latent_scheduler": s})
+    out = train(desk_h5, tmp_path / "run", tcfg, policy_config=pcfg)
+    assert out["step"] == 2
+    policy = Policy.from_pretrained(tmp_path / "run")
+    assert policy.model.cfg.latent_scheduler.prediction_type == "epsilon"
+    env = DeskEnv(render=("static", "gripper"))
+    try:
+        plan = policy.predict(env.reset(), "open the drawer", torch.Generator().manual_seed(0))
+    finally:
+        env.close()
+    assert all(np.isfinite(np.asarray(v, dtype=float)).all() for v in plan.values())

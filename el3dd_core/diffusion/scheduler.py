@@ -18,6 +18,20 @@ from el3dd_core.devices import seeded_randn
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 
+# Named latent-diffusion objectives (``--set policy.latent_scheduler=NAME``).
+# "sample-cosine", el3dd's default: the denoiser predicts the clean latent on the cosine schedule, whose
+#   last step (abar 4e-6) is pure noise, as sampling's start is; measured better than the paper's on the desk.
+# "epsilon-linear", the paper's objective ||eps_theta - eps||^2: epsilon prediction needs a last step that
+#   is near pure noise but not so near that recovering the latent, (h - sqrt(1 - abar) eps) / sqrt(abar),
+#   divides by almost 0: on the cosine schedule sqrt(abar_T) = 0.002 and the samples diverge. A linear beta
+#   from 1e-4 to 0.3 over 25 steps ends at abar 0.015 (98.5 % of the variance noise, sqrt(abar) 0.12), and
+#   the estimate of the clean latent is clipped to +-4 (4 sd of the unit-variance latents).
+NAMED_SCHEDULES = {
+    "sample-cosine": dict(beta_schedule="squaredcos_cap_v2", prediction_type="sample", clip_sample_range=None),
+    "epsilon-linear": dict(beta_schedule="linear", beta_start=1e-4, beta_end=0.3, prediction_type="epsilon",
+                           clip_sample_range=4.0),
+}
+
 
 @dataclass
 class SchedulerConfig:
@@ -34,6 +48,13 @@ class SchedulerConfig:
     prediction_type: str = "epsilon"
     clip_sample_range: float | None = 1.0
     eta: float = 0.0
+
+    @classmethod
+    def named(cls, name: str) -> "SchedulerConfig":
+        """A named objective and schedule (``NAMED_SCHEDULES``)."""
+        if name not in NAMED_SCHEDULES:
+            raise ValueError(f"unknown schedule {name!r}; named schedules: {', '.join(NAMED_SCHEDULES)}")
+        return cls(**NAMED_SCHEDULES[name])
 
     def __post_init__(self):
         if self.kind not in ("ddpm", "ddim"):

@@ -86,12 +86,15 @@ class PolicyConfig:
         to the gripper's (``geometry.trajectory.rotations_from_relative``): level like "world", without
         the desk's absolute yaw, most of the world targets' rotation variance; the ``desk-cpu``
         preset's frame. A latent policy's VAE must be trained on the same frame.
-    latent_scheduler: the noise schedule of latent diffusion. Default: ``squaredcos_cap_v2`` with
-        sample prediction, no clipping. Why not the position schedule: 3DDA's ``scaled_linear``
+    latent_scheduler: the objective and noise schedule of latent diffusion; a name from
+        ``diffusion.scheduler.NAMED_SCHEDULES`` also sets it (``--set policy.latent_scheduler=NAME``).
+        Default ("sample-cosine"): ``squaredcos_cap_v2`` with sample prediction, no clipping. The paper's
+        objective is epsilon prediction, ``||eps_theta - eps||^2``: "epsilon-linear" offers it, on a linear
+        schedule that ends near pure noise without the division by almost 0 below. Why not the position schedule: 3DDA's ``scaled_linear``
         over 25 steps ends at alpha_bar = 0.83, so training never sees more than 0.41 of noise,
         while sampling starts from pure N(0, I) latents; a latent policy trained that way denoised
         a training-like start to 14 mm but pure noise to 55 mm (worse than staying still, gripper at
-        chance). The cosine schedule ends at alpha_bar ~ 1e-4, where epsilon prediction is
+        chance). The cosine schedule ends at alpha_bar ~ 4e-6, where epsilon prediction is
         degenerate (the clean latent is recovered by dividing by sqrt(alpha_bar): unclipped samples
         were metres off), so the denoiser predicts the clean latent. Latents have unit variance,
         not a [-1, 1] range, so nothing is clipped. Configs saved before this field existed load
