@@ -11,7 +11,7 @@ CLIP_LEVELS = ("res3", "res4", "res5")  # the CLIP ResNet levels 3DDA's FPN read
 
 def text_encoder_names(names: str) -> list[str]:
     """``names``: a comma list of sbert, clip, or "none"; checked before anything is read or loaded."""
-    from el3dd_core.encoders.text import EncoderError
+    from el3dd_core.encoders.errors import EncoderError
 
     chosen = [] if names == "none" else [n.strip() for n in names.split(",") if n.strip()]
     unknown = [n for n in chosen if n not in TEXT_ENCODERS]
@@ -32,7 +32,7 @@ def text_encoders(names: str, sbert_model: str, clip_model: str = "ViT-B-32", cl
 def feature_trunk(name: str, weights: str, lseg_size: str = "full"):
     """-> (trunk, levels) of ``--feature-cache NAME``, or (None, ()) for "none". ``weights`` "random":
     untrained; lseg needs its checkpoint (LSeg has no published tag to fall back on)."""
-    from el3dd_core.encoders.text import EncoderError
+    from el3dd_core.encoders.errors import EncoderError
 
     if name == "none":
         return None, ()

@@ -19,11 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from el3dd_core.encoders.errors import EncoderError  # noqa: F401  (raised here; callers import it from here)
+
 DEFAULT_SBERT = "sentence-transformers/all-mpnet-base-v2"
-
-
-class EncoderError(RuntimeError):
-    """An encoder that cannot be loaded; the message says what to install or pass instead."""
 
 
 class SBertEncoder:
