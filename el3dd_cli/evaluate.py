@@ -105,7 +105,7 @@ def task_table(summary: dict) -> Table:
 
 
 def evaluate(
-    policy: str = typer.Argument(..., help="A policy folder, a train-ldm run (its final_ema/ when it trained with --ema, else final/), "
+    policy: str = typer.Argument(..., help="A policy folder, a train-ldm run (its final_ema/ when it trained with an EMA, else final/), "
                                                  "or expert | random | zero."),
     env: str = typer.Option("desk", "--env", help="desk (built in) or calvin (needs calvin_env installed)."),
     calvin_config: str = typer.Option(None, "--calvin-config",
