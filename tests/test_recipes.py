@@ -77,7 +77,9 @@ def test_overrides_are_read_by_the_fields_type_and_checked():
     assert (p.proprio, p.plan_pace, p.latent_scheduler.prediction_type) == ("position", None, "epsilon")
     assert p.latent_scheduler.beta_schedule == "squaredcos_cap_v2"  # the rest of the group stays the recipe's
     for bad, message in [({"lrr": "1"}, "unknown field 'lrr'"), ({"noise_draws": "1.5"}, "noise_draws='1.5': not a valid int"),
-                         ({"clip_actions": "yes"}, "not a valid bool"), ({"policy.latent_scheduler": "x"}, "a group of fields"),
+                         ({"clip_actions": "yes"}, "not a valid bool"), ({"policy.latent_scheduler": 3}, "a group of fields"),
+                         ({"policy.latent_scheduler": "x"}, "policy.latent_scheduler: unknown schedule 'x'"),
+                         ({"policy.position_bounds.x": "1"}, "cannot be set: they are the data's action bounds"),
                          ({"policy.proprio.x": "1"}, "has no fields"), ({"components": "sbert"}, "give --components"),
                          ({"policy.sbert_dim": "3"}, "policy.sbert_dim cannot be set"), ({"max_minutes": "0"}, "max_minutes must be positive"),
                          ({"policy.plan_pace": "-1"}, "plan_pace must be a positive")]:
