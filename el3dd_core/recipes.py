@@ -152,9 +152,7 @@ def train_vae_configs(name: str, overrides: dict[str, Any] | None = None, **budg
 
 
 def _components(components: tuple[str, ...] | str) -> tuple[str, ...]:
+    """``--components``' comma list (or "none") as a tuple; ``TrainConfig`` checks the names."""
     if isinstance(components, str):
-        components = () if components in ("", "none") else tuple(c.strip() for c in components.split(",") if c.strip())
-    bad = [c for c in components if c not in ("sbert", "lseg")]
-    if bad:
-        raise ValueError(f"unknown component(s) {', '.join(bad)}; choose from lseg, sbert (or none)")
+        return () if components in ("", "none") else tuple(c.strip() for c in components.split(",") if c.strip())
     return tuple(components)

@@ -80,8 +80,9 @@ class EvalConfig:
             raise ValueError(f"chains must be in 1..1000 (CALVIN's protocol), got {self.chains}")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
-        if self.plan_pace != "policy" and self.plan_pace is not None and (isinstance(self.plan_pace, str) or not self.plan_pace > 0):
-            raise ValueError(f"--plan-pace must be 'policy', 'none' or a positive distance per step in metres, got {self.plan_pace!r}")
+        from el3dd_core.policy.pacing import check_plan_pace
+
+        check_plan_pace(self.plan_pace)
         from el3dd_core.diffusion.scheduler import SAMPLERS
 
         if self.sampler is not None and self.sampler not in SAMPLERS:
@@ -108,8 +109,9 @@ class EvalConfig:
             raise ValueError(f"recorded chain(s) {bad} outside 0..{self.chains - 1}")
 
     def resolved_plan_pace(self) -> float | None:
-        """The pace the plans run at: "policy" read from the policy's config (None for the reference
-        agents, which have no plans, and for a folder that is not a policy: the agent reports that)."""
+        """The pace the plans run at, and the one the workers' agents are given, so that what is pinned is
+        what runs: "policy" read from the policy's config (None for the reference agents, which have no
+        plans, and for a folder that is not a policy: loading it reports that)."""
         if self.plan_pace != "policy":
             return None if self.policy in REFERENCE_AGENTS else self.plan_pace
         if self.policy in REFERENCE_AGENTS:
@@ -120,8 +122,7 @@ class EvalConfig:
             raw = json.loads((resolve_policy_path(self.policy) / "config.json").read_text())
         except (AgentError, OSError, ValueError):
             return None
-        pace = raw.get("plan_pace") if isinstance(raw, dict) else None
-        return float(pace) if isinstance(pace, (int, float)) and pace > 0 else None
+        return raw.get("plan_pace") if isinstance(raw, dict) else None  # PolicyConfig checks it on loading
 
     def pinned(self) -> dict:
         """What must match to resume or merge: everything that changes a chain's result. The shard
@@ -198,7 +199,7 @@ def _init_worker(cfg: EvalConfig, threads: int) -> None:
     torch.set_num_threads(threads)
     env = make_env(cfg.env, cfg.calvin_config)
     _WORKER.update(cfg=cfg, env=env, agent=make_agent(cfg.policy, env, cfg.replan_every, cfg.inference_steps, cfg.inference,
-                                                                   cfg.candidates, cfg.plan_pace, cfg.sampler, cfg.device),
+                                                                   cfg.candidates, cfg.resolved_plan_pace(), cfg.sampler, cfg.device),
                    instructions=evaluation_sentences(cfg.instructions))
 
 
@@ -238,7 +239,7 @@ def check_agent(cfg: EvalConfig) -> None:
 
         try:
             PolicyAgent(resolve_policy_path(cfg.policy), ("static", "gripper") if cfg.env == "calvin" else DeskEvalEnv.cameras,
-                        cfg.replan_every, cfg.inference_steps, plan_pace=cfg.plan_pace, sampler=cfg.sampler)
+                        cfg.replan_every, cfg.inference_steps, plan_pace=cfg.resolved_plan_pace(), sampler=cfg.sampler)
         except CheckpointError as e:
             raise AgentError(str(e)) from None
 

@@ -30,7 +30,7 @@ from el3dd_core.geometry.rotations import euler_to_matrix, matrix_to_intrinsic_x
 from el3dd_core.geometry.trajectory import gripper_state, plan_euler
 from el3dd_core.policy.folders import policy_folder
 from el3dd_core.policy.modeling import DiffuserActor
-from el3dd_core.policy.pacing import paced_indices
+from el3dd_core.policy.pacing import check_plan_pace, paced_indices
 from el3dd_core.sim import cameras as C
 
 
@@ -39,11 +39,7 @@ INFERENCE_MODES = ("eager", "compiled")
 
 def resolve_plan_pace(plan_pace: float | str | None, cfg) -> float | None:
     """``plan_pace`` as metres per step or None: "policy" reads the policy config's own (``cfg.plan_pace``)."""
-    if plan_pace == "policy":
-        return cfg.plan_pace
-    if isinstance(plan_pace, str) or (plan_pace is not None and not plan_pace > 0):
-        raise ValueError(f"plan_pace must be 'policy', None or a positive distance per step in metres, got {plan_pace!r}")
-    return plan_pace
+    return cfg.plan_pace if check_plan_pace(plan_pace) == "policy" else plan_pace
 
 
 class Policy:

@@ -30,6 +30,13 @@ def paced_indices(tcp: np.ndarray, xyz: np.ndarray, euler: np.ndarray, pace: flo
     return [int(round(i)) - 1 for i in np.linspace(n / k, n, k)]
 
 
+def check_plan_pace(pace: float | str | None) -> float | str | None:
+    """``pace`` if it is "policy" (the policy's own), None (every pose) or a positive distance per step."""
+    if pace == "policy" or pace is None or (not isinstance(pace, str) and pace > 0):
+        return pace
+    raise ValueError(f"plan_pace must be 'policy', None or a positive distance per step in metres, got {pace!r}")
+
+
 def parse_plan_pace(text: str) -> float | str | None:
     """``--plan-pace``'s text: "policy" (the policy's own pace), "none" (every pose, one per step) or
     metres per step. A ValueError names what was given."""
