@@ -264,7 +264,6 @@ def test_policy_on_other_cameras_is_refused(tiny_policy, tmp_path):
     (["nowhere"], "no such file"),
     (["{empty}"], "holds no el3dd policy"),
     (["random", "--env", "gazebo"], "unknown env"),
-    (["expert", "--env", "calvin"], "desk only"),
     (["random", "--chains", "0"], "chains must be"),
     (["random", "--shard", "2/2"], "shard must be"),
     (["random", "--inference", "fast"], "inference must be"),

@@ -87,18 +87,21 @@ def _as_option(message: str) -> str:
 
 
 class ExpertAgent:
-    """The privileged scripted expert (desk only): the upper bound of the protocol."""
+    """The privileged scripted expert: the upper bound of the protocol, on the desk and on calvin_env."""
 
     def __init__(self, env):
-        if getattr(env, "name", None) != "desk":
-            raise AgentError("the scripted expert reads the desk's privileged state; it runs on --env desk only")
+        if not hasattr(env, "expert_world"):
+            raise AgentError(f"the scripted expert reads a simulator's privileged state, which {getattr(env, 'name', env)!r} "
+                             "does not offer")
         self.env = env
 
     def reset(self, task: str, instruction: str, seed) -> None:
         from el3dd_core.sim.expert import Expert
 
-        self.expert = Expert(self.env.sim)
-        self.expert._gripper = self.env.sim.gripper_action
+        world = self.env.expert_world()
+        self.world = world
+        self.expert = Expert(world)
+        self.expert._gripper = world.gripper_action
         self.actions = self.expert.actions(task)
         self.last = None
 
@@ -107,7 +110,8 @@ class ExpertAgent:
             self.last = next(self.actions)
         except StopIteration:  # script finished without success: hold still
             if self.last is None:
-                self.last = np.array([0, 0, 0, 0, 0, 0, self.env.sim.gripper_action])
+                w = self.world  # hold the commanded pose (a relative zero would be relative to another target on calvin_env)
+                self.last = (np.array(w.target_pos), np.array(w.target_euler), (w.gripper_action,))
         except RuntimeError as e:  # the script found no way to do the task in this state
             raise RuntimeError(f"expert: {e}") from None
         return self.last

@@ -197,6 +197,7 @@ class CalvinEvalEnv:
         self.oracle = hydra.utils.instantiate(tasks_cfg)
         self.cameras = tuple(c.name for c in self.env.cameras)
         self._info = None
+        self._world = None
 
     # calvin_env's reset() and step() end in get_obs(), which renders every camera (static and gripper:
     # ~64 ms on a CPU against ~1.6 ms of physics a step, docs/benchmarks.md). reset and step below are
@@ -210,10 +211,23 @@ class CalvinEvalEnv:
         e.robot.reset(np.asarray(robot_obs))
         e.p.stepSimulation(physicsClientId=e.cid)
         self._info = e.get_info()
+        self._world = None
+        info = e.robot.get_observation()[1]
+        orn = info["tcp_orn"]  # euler where the robot's euler_obs is set (CALVIN's configs), else a quaternion
+        self.target_pos = np.array(info["tcp_pos"], dtype=float)
+        self.target_euler = np.array(orn if len(orn) == 3 else e.p.getEulerFromQuaternion(orn), dtype=float)
+        self.gripper_action = 1.0 if float(np.asarray(robot_obs)[14]) >= 0 else -1.0
 
     def step(self, action) -> None:
         e = self.env  # PlayTableSimEnv.step (not in VR) without its get_obs()
-        e.robot.apply_action(calvin_action(action))
+        action = calvin_action(action)
+        e.robot.apply_action(action)
+        # The commanded target, which calvin_env keeps only for relative actions (the expert reads it).
+        if isinstance(action, tuple):
+            self.target_pos, self.target_euler = np.array(action[0], dtype=float), np.array(action[1], dtype=float)
+        elif e.robot.use_target_pose:
+            self.target_pos, self.target_euler = np.array(e.robot.target_pos), np.array(e.robot.target_orn)
+        self.gripper_action = float(e.robot.gripper_action)
         for _ in range(e.action_repeat):
             e.p.stepSimulation(physicsClientId=e.cid)
         e.scene.step()
@@ -235,6 +249,14 @@ class CalvinEvalEnv:
 
     def task_state(self):
         return self._info
+
+    def expert_world(self):
+        """The scripted expert's privileged view of this env (``evaluation/calvin_world.py``)."""
+        from el3dd_core.evaluation.calvin_world import CalvinWorld
+
+        if self._world is None:
+            self._world = CalvinWorld(self)
+        return self._world
 
     def completed(self, start, task: str) -> bool:
         if task not in self.oracle.tasks:  # calvin_env's Tasks would answer "not done" for ever

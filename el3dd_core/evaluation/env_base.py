@@ -32,4 +32,8 @@ class EvalEnv(Protocol):
 
     def completed(self, start, task: str) -> bool: ...
 
+    def expert_world(self):
+        """What the scripted expert reads and steps (``sim/expert.py``): the desk's ``DeskEnv``, calvin_env's
+        ``CalvinWorld``."""
+
     def close(self) -> None: ...

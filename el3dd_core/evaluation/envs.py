@@ -48,6 +48,10 @@ class DeskEvalEnv:
     def task_state(self):
         return self._snapshot
 
+    def expert_world(self):
+        """The scripted expert's privileged view: the desk itself."""
+        return self.sim
+
     def completed(self, start, task: str) -> bool:
         from el3dd_core.tasks.oracle import completed_tasks
 

@@ -218,11 +218,9 @@ def _run_one(index: int, state: dict, chain: tuple, record_path: str | None) -> 
 # ----------------------------------------------------------------------------- parent side
 def check_agent(cfg: EvalConfig) -> None:
     """Fail fast in the parent on a bad policy or simulator, before any worker starts."""
-    from el3dd_core.evaluation.agents import AgentError, ExpertAgent, resolve_policy_path
+    from el3dd_core.evaluation.agents import AgentError, resolve_policy_path
     from el3dd_core.evaluation.envs import DeskEvalEnv
 
-    if cfg.policy == "expert" and cfg.env != "desk":
-        ExpertAgent(object())  # raises the explanatory error
     if cfg.env == "calvin":
         from el3dd_core.evaluation.calvin_adapter import check_calvin
 

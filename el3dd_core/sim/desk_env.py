@@ -16,6 +16,7 @@ import pybullet as pb
 from el3dd_core.calvin_scene import CAMERAS, STATIC_T_WORLD_CAM
 from el3dd_core.sim import cameras as C
 from el3dd_core.sim import layout as L
+from el3dd_core.sim.expert_geometry import DESK
 from el3dd_core.sim.scene import ARM_JOINTS, FINGER_JOINTS, TCP_LINK, build_desk
 from el3dd_core.sim.snapshot import Snapshot, take_snapshot
 
@@ -140,6 +141,14 @@ class DeskEnv:
         for name, force in (("slide_link", 8.0), ("drawer_link", 8.0), ("switch_link", 3.0)):
             pb.setJointMotorControl2(t, self._joint_ids[name], pb.VELOCITY_CONTROL, targetVelocity=0, force=force, physicsClientId=c)
         pb.setJointMotorControl2(t, self._joint_ids["button_link"], pb.POSITION_CONTROL, targetPosition=0.0, force=3.0, positionGain=0.2, physicsClientId=c)
+
+    geometry = DESK  # where the scripted expert's skills go (sim/expert_geometry.py)
+
+    def link_pose(self, link: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position and 3x3 rotation of a table link (``bodies.links``), for the expert's handles."""
+        pos, quat = pb.getLinkState(self.bodies.table, self.bodies.links[link], computeForwardKinematics=1,
+                                    physicsClientId=self.client)[4:6]
+        return np.asarray(pos), np.asarray(pb.getMatrixFromQuaternion(quat)).reshape(3, 3)
 
     def joint_value(self, link: str) -> float:
         return float(pb.getJointState(self.bodies.table, self._joint_ids[link], physicsClientId=self.client)[0])

@@ -1,7 +1,10 @@
-"""A scripted expert for the 34 CALVIN tasks on the desk.
+"""A scripted expert for the 34 CALVIN tasks, on the desk and on calvin_env.
 
-The expert reads privileged state (block poses, joint values) and drives the same ``step()`` a
-policy uses, with absolute TCP targets interpolated at <= 1.2 cm and <= 0.06 rad per 30 Hz step,
+The expert reads privileged state (block poses, joint values, link poses) from a *world*: the
+desk's ``DeskEnv`` or calvin_env's ``CalvinWorld`` (``evaluation/calvin_world.py``), which offer the
+same few reads (``robot_obs``, ``target_pos``/``target_euler``/``gripper_action``, ``snapshot``,
+``joint_value``, ``link_pose``) and a ``geometry`` (``sim/expert_geometry.py``: where handles, the
+button, the drawer and the shelf are). It drives the same ``step()`` a policy uses, with absolute TCP targets interpolated at <= 1.2 cm and <= 0.06 rad per 30 Hz step,
 so every recorded motion is smooth and physically executed: grasps hold by finger friction,
 doors and the drawer are moved by grasping their knobs, the button is pressed, the switch is
 grasped and slid along its axis.
@@ -14,8 +17,7 @@ from typing import Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from el3dd_core.sim import layout as L
-from el3dd_core.sim.desk_env import DeskEnv
+from el3dd_core.sim.expert_geometry import DESK, ExpertGeometry
 
 MAX_STEP_POS = 0.012
 MAX_STEP_ROT = 0.06
@@ -31,6 +33,11 @@ def down_quat(yaw: float) -> Rotation:
     return Rotation.from_euler("z", yaw) * Rotation.from_euler("x", np.pi)
 
 
+def handle_quat(handle) -> Rotation:
+    """The hand at a handle (``expert_geometry.Handle``): pointing down at its yaw, then tilted about x."""
+    return Rotation.from_euler("x", handle.tilt) * down_quat(handle.yaw)
+
+
 def grasp_yaw(block_yaw: float) -> float:
     """Hand yaw that closes the fingers across the block's short (local y) axis, nearest neutral."""
     candidates = [block_yaw + k * np.pi for k in range(-3, 4)]
@@ -42,11 +49,12 @@ class Expert:
 
     PUSH_TRAVEL = 0.13  # the hand's travel in a block push: the block moves 0.10-0.11 m, CALVIN's 0.10 asked
 
-    def __init__(self, env: DeskEnv, push_travel: float = PUSH_TRAVEL):
+    def __init__(self, env, push_travel: float = PUSH_TRAVEL):
         """push_travel: how far the hand moves a pushed block's side (m). Why not fixed: at 0.13 the
         block stops 0-7 mm past the oracle's 0.10, so demonstrations that run past success
         (``collect --segment-end motion``) push farther, and the policy learns a margin."""
         self.env = env
+        self.geo: ExpertGeometry = getattr(env, "geometry", DESK)
         self._gripper = OPEN
         self.push_travel = push_travel
 
@@ -86,53 +94,70 @@ class Expert:
         return s.pos.copy(), float(np.arctan2(m[1, 0], m[0, 0]))  # yaw of the block's x axis
 
     def knob(self, link: str) -> np.ndarray:
-        import pybullet as pb
-
-        c, t = self.env.client, self.env.bodies.table
-        pos, quat = pb.getLinkState(t, self.env.bodies.links[link], computeForwardKinematics=1, physicsClientId=c)[4:6]
-        box = L.DOOR[1] if link == "slide_link" else L.DRAWER[5] if link == "drawer_link" else L.SWITCH[0]
-        rot = np.asarray(pb.getMatrixFromQuaternion(quat)).reshape(3, 3)
-        return np.asarray(pos) + rot @ np.asarray(box.center)
+        """World position of ``link``'s handle (its grasp point, ``geometry.handles``)."""
+        pos, rot = self.env.link_pose(link)
+        return np.asarray(pos) + np.asarray(rot) @ np.asarray(self.geo.handles[link].offset)
 
     # --------------------------------------------------------------- skills
     def pick(self, color: str, lift: float = 0.1) -> Iterator[tuple]:
         pos, yaw = self.block(color)
-        rot = down_quat(grasp_yaw(yaw))
-        grasp = pos + np.array([0.0, 0.0, 0.004])
+        shelf = pos[1] > self.geo.table_y_max
+        # Under a cabinet beam the hand keeps its long axis along x (a turned hand reaches the beam); the
+        # fingers' squeeze turns the block (CALVIN's shelf yaws are within 22.5 degrees of it).
+        beam = shelf and np.isfinite(self.geo.low_tcp_y_max)
+        rot = down_quat(NEUTRAL_YAW if beam else grasp_yaw(yaw))
+        grasp = pos + np.array([0.0, 0.0, self.geo.block_grasp_dz])
+        grasp[1] = max(min(grasp[1], self.geo.low_tcp_y_max), pos[1] - 0.015)  # clear of the cabinet's top beam
+        lo, hi = self.geo.shelf_x
+        if shelf and not lo <= grasp[0] <= hi:
+            # A shelf block near a cabinet wall: the hand, 0.2 m long along the closing axis, would hit the
+            # wall; tilt it about y so that its end by the wall rises, and lift the TCP so the other finger clears.
+            side = 1.0 if grasp[0] > hi else -1.0
+            rot = Rotation.from_euler("y", -side * self.WALL_TILT) * rot
+            grasp[2] += 0.02 * np.sin(self.WALL_TILT)
         yield from self.move(grasp + [0, 0, 0.1], rot, OPEN)
         yield from self.move(grasp, rot)
         yield from self.gripper(CLOSE)
         yield from self.move(grasp + [0, 0, lift], rot, settle=6)
+
+    WALL_TILT = np.deg2rad(20.0)
 
     def release_and_retreat(self, up: float = 0.1) -> Iterator[tuple]:
         yield from self.gripper(OPEN, steps=10)
         pos = np.asarray(self.env.target_pos) + [0, 0, up]
         yield from self.move(pos, Rotation.from_euler("xyz", self.env.target_euler))
 
-    CARRY_Z = 0.66  # a held block clears the sliding door (top at 0.60) at this TCP height
-
     def place_at(self, spot: np.ndarray, drop: float = 0.008) -> Iterator[tuple]:
         rot = Rotation.from_euler("xyz", self.env.target_euler)
         here = np.asarray(self.env.target_pos, dtype=float)
-        carry = max(self.CARRY_Z, spot[2] + 0.1)
+        carry = max(self.geo.carry_z, spot[2] + 0.1)
+        spot = np.array([spot[0], min(spot[1], self.geo.low_tcp_y_max), spot[2]])
         yield from self.move([here[0], here[1], carry], rot, settle=1)
-        yield from self.move([spot[0], spot[1], carry], rot)
+        entry = self.geo.shelf_entry_y
+        if entry is not None and spot[1] > self.geo.table_y_max:
+            # The sliding door stands higher than the hand can carry a block under the cabinet's top:
+            # pass in front of it, then go into the shelf's open half low, straight along y.
+            yield from self.move([spot[0], min(here[1], entry), carry], rot)
+            yield from self.move([spot[0], min(here[1], entry), spot[2] + 0.04], rot)
+            yield from self.move([spot[0], spot[1], spot[2] + 0.04], rot)
+        else:
+            yield from self.move([spot[0], spot[1], carry], rot)
         yield from self.move(np.asarray(spot) + [0, 0, drop], rot, settle=4)
         yield from self.release_and_retreat()
 
-    def slide_knob(self, link: str, delta: np.ndarray, approach_yaw: float = NEUTRAL_YAW) -> Iterator[tuple]:
-        knob = self.knob(link)
-        rot = down_quat(approach_yaw)
-        yield from self.move(knob + [0, 0, 0.08], rot, OPEN)
+    def slide_knob(self, link: str, delta: np.ndarray) -> Iterator[tuple]:
+        knob, handle = self.knob(link), self.geo.handles[link]
+        rot = handle_quat(handle)
+        yield from self.move(knob + [0, 0, handle.approach], rot, OPEN)
         yield from self.move(knob + [0, 0, 0.002], rot)
         yield from self.gripper(CLOSE)
         yield from self.move(knob + delta, rot, settle=6)
         yield from self.gripper(OPEN, steps=8)
-        yield from self.move(knob + delta + [0, 0, 0.08], rot)
+        yield from self.move(knob + delta + [0, 0, handle.approach], rot)
 
     def push(self, color: str, dx: float) -> Iterator[tuple]:
         pos, yaw = self.block(color)
-        hx, hy, _ = L.BLOCK_HALF_EXTENTS[color]
+        hx, hy, _ = self.geo.block_half_extents[color]
         reach = abs(hx * np.cos(yaw)) + abs(hy * np.sin(yaw))
         side = -np.sign(dx)
         rot = down_quat(NEUTRAL_YAW)  # the hand's long side along x: it stays clear of the door
@@ -153,16 +178,16 @@ class Expert:
         yield from self.release_and_retreat()
 
     def press_button(self) -> Iterator[tuple]:
-        top = np.array([L.BUTTON_ORIGIN[0], L.BUTTON_ORIGIN[1], L.BUTTON_ORIGIN[2] + 0.03])
+        top = np.asarray(self.geo.button_top, dtype=float)
         rot = down_quat(NEUTRAL_YAW)
         yield from self.move(top + [0, 0, 0.08], rot, CLOSE)
-        yield from self.move(top + [0, 0, -0.012], rot, settle=6)
+        yield from self.move(top + [0, 0, -self.geo.button_press], rot, settle=6)
         yield from self.move(top + [0, 0, 0.08], rot)
 
     def toggle_switch(self, on: bool) -> Iterator[tuple]:
-        axis = np.asarray(L.SWITCH_AXIS)
-        travel = (L.SWITCH_RANGE[1] + 0.01) if on else -(L.SWITCH_RANGE[1] + 0.01)
-        yield from self.slide_knob("switch_link", axis * travel, approach_yaw=NEUTRAL_YAW)
+        axis = np.asarray(self.geo.switch_axis)
+        travel = self.geo.switch_travel if on else -self.geo.switch_travel
+        yield from self.slide_knob("switch_link", axis * travel)
 
     # --------------------------------------------------------------- tasks
     def held_block(self) -> str | None:
@@ -191,18 +216,18 @@ class Expert:
         elif task.startswith("push_"):
             yield from self.push(parts[1], self.push_travel if parts[-1] == "right" else -self.push_travel)
         elif task in ("move_slider_left", "move_slider_right"):
-            d = L.SLIDER_RANGE[1] + 0.01
+            d = self.geo.slider_travel
             yield from self.slide_knob("slide_link", np.array([-d if task.endswith("left") else d, 0, 0]))
         elif task in ("open_drawer", "close_drawer"):
-            d = L.DRAWER_RANGE[1] + 0.005
+            d = self.geo.drawer_travel
             yield from self.slide_knob("drawer_link", np.array([0, -d if task == "open_drawer" else d, 0]))
         elif task.startswith("lift_"):
             yield from self.pick(parts[1])
         elif task == "place_in_slider":
             yield from self.place_at(self._free_shelf_spot() + [0, 0, 0.004])
         elif task == "place_in_drawer":
-            d = env.joint_value("drawer_link")
-            spot = np.array([L.DRAWER_ORIGIN[0], L.DRAWER_ORIGIN[1] - d - 0.06, 0.30 + 0.024])
+            x, y, z = self.geo.drawer_floor
+            spot = np.array([x, y - env.joint_value("drawer_link"), z])
             yield from self.place_at(spot)
         elif task == "stack_block":
             held = self.held_block()
@@ -226,7 +251,7 @@ class Expert:
     def _on_table(self, color: str) -> bool:
         """Resting on the table top (by geometry: contacts may include the button or another block)."""
         b = self.env.snapshot().blocks[color]
-        return abs(b.pos[2] - (L.TABLE_TOP_Z + 0.02)) < 0.01 and b.pos[1] < 0.02
+        return abs(b.pos[2] - (self.geo.table_top_z + 0.02)) < 0.01 and b.pos[1] < self.geo.table_y_max
 
     def _top_block(self) -> str:
         snap = self.env.snapshot()
@@ -239,20 +264,23 @@ class Expert:
 
     def _free_table_spot(self) -> np.ndarray:
         snap = self.env.snapshot()
-        candidates = [np.array([x, y, L.TABLE_TOP_Z + 0.02]) for x in (0.05, 0.14, 0.23, 0.32, -0.02) for y in (-0.12, -0.06, -0.18)]
+        candidates = [np.array([x, y, self.geo.table_top_z + 0.02]) for x, y in self.geo.free_table_spots]
         occupied = [b.pos for b in snap.blocks.values()]
         return max(candidates, key=lambda p: min(np.linalg.norm(p[:2] - o[:2]) for o in occupied))
 
     def _free_shelf_spot(self) -> np.ndarray:
         """A spot on the open shelf half, clear of the door and as far as possible from other blocks."""
-        door = L.door_x(self.env.joint_value("slide_link"))
-        left_open = door > -0.07
+        geo = self.geo
+        slider = self.env.joint_value("slide_link")
+        door = geo.door_x(slider)
+        left_open = slider < geo.slider_mid
         # The hand is 0.2 m long along the finger axis (x here): keep it 1 cm inside the cabinet walls.
-        lo, hi = (-0.32, door - 0.165 - 0.05) if left_open else (door + 0.165 + 0.05, 0.14)
-        spot = np.array(L.DESK_SPOTS.block_slider_left if left_open else L.DESK_SPOTS.block_slider_right)
+        clear = geo.door_half_width + geo.door_clearance
+        lo, hi = (geo.shelf_x[0], door - clear) if left_open else (door + clear, geo.shelf_x[1])
+        spot = np.array(geo.shelf_spots[0] if left_open else geo.shelf_spots[1])
         snap = self.env.snapshot()
         held = self.held_block()
-        others = [b.pos for c, b in snap.blocks.items() if c != held and b.pos[1] > 0.03]
+        others = [b.pos for c, b in snap.blocks.items() if c != held and b.pos[1] > geo.table_y_max + 0.01]
         candidates = [np.array([x, spot[1], spot[2]]) for x in np.linspace(lo, hi, 12)]
         clear = [p for p in candidates if all(abs(p[0] - o[0]) > 0.065 for o in others)]
         if not clear:
@@ -262,14 +290,15 @@ class Expert:
     def push_into_drawer(self) -> Iterator[tuple]:
         color = next(c for c in ("red", "blue", "pink") if self._on_table(c))
         pos, _ = self.block(color)
-        target_x = np.clip(pos[0], L.DRAWER_ORIGIN[0] - 0.08, L.DRAWER_ORIGIN[0] + 0.08)
+        cx, half = self.geo.drawer_floor[0], self.geo.drawer_x_half
+        target_x = np.clip(pos[0], cx - half, cx + half)
         rot = down_quat(NEUTRAL_YAW)  # fingers closing along x: broad side faces -y
         behind = np.array([pos[0], pos[1] + 0.05, pos[2] + 0.002])
         yield from self.move(behind + [0, 0, 0.08], rot, CLOSE)
         yield from self.move(behind, rot)
         if abs(target_x - pos[0]) > 0.01:  # first line the block up with the drawer
             yield from self.move(behind + [0, -0.04, 0], rot)
-        end = np.array([target_x, -0.30, pos[2] + 0.002])
+        end = np.array([target_x, self.geo.drawer_push_end_y, pos[2] + 0.002])
         yield from self.move(end, rot, settle=10)
         yield from self.move(end + [0, 0.03, 0.12], rot, settle=20)
 
@@ -278,10 +307,11 @@ class Expert:
         """Where ``task``'s grasp closes (TCP position, hand orientation, "block" or "knob"); None without one."""
         parts = task.split("_")
         if task in KNOB_LINKS:
-            return self.knob(KNOB_LINKS[task]) + [0, 0, 0.002], down_quat(NEUTRAL_YAW), "knob"
+            link = KNOB_LINKS[task]
+            return self.knob(link) + [0, 0, 0.002], handle_quat(self.geo.handles[link]), "knob"
         if task.startswith(("lift_", "rotate_")) or task == "unstack_block":
             pos, yaw = self.block(self._top_block() if task == "unstack_block" else parts[1])
-            return pos + [0, 0, 0.004], down_quat(grasp_yaw(yaw)), "block"
+            return pos + [0, 0, self.geo.block_grasp_dz], down_quat(grasp_yaw(yaw)), "block"
         return None
 
     def missed_grasp(self, task: str, offset: np.ndarray) -> Iterator[tuple]:
