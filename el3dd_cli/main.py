@@ -89,7 +89,7 @@ def preprocess(
                                                help="Rotation targets between frames: 'slerp' or 'euler-spline' (3DDA: a cubic spline per Euler angle)."),
     text_encoders: str = typer.Option("sbert", "--text-encoders", help="Comma list of sbert, clip; or none."),
     sbert_model: str = typer.Option("sentence-transformers/all-mpnet-base-v2", "--sbert-model",
-                                    help="Hub name, local path, 'mpnet' (the paper's all-mpnet-base-v2 from its registry wheels, offline) or 'minilm' (the packaged offline all-MiniLM-L6-v2)."),
+                                    help="Hub name, local path, 'mpnet' (the paper's all-mpnet-base-v2 from its registry wheels, offline) or 'minilm' (the packaged offline all-MiniLM-L6-v2); a comma list stores one embedding per model."),
     clip_model: str = typer.Option("ViT-B-32", "--clip-model", help="open_clip model name for the CLIP text tokens."),
     clip_weights: str = typer.Option("openai", "--clip-weights", help="open_clip pretrained tag, a local file, or 'random'."),
     feature_cache: str = typer.Option("none", "--feature-cache",

@@ -83,3 +83,31 @@ def test_the_real_model_is_768_d_unit_normalised_and_groups_paraphrases(tmp_path
     for i in range(0, 6, 2):  # each paraphrase is closer to its pair than to any other task's sentence
         others = [j for j in range(6) if j // 2 != i // 2]
         assert sim[i, i + 1] > sim[i, others].max() and sim[i + 1, i] > sim[i + 1, others].max()
+
+
+def test_a_comma_list_of_sbert_models_gives_one_encoder_each(monkeypatch):
+    """--sbert-model minilm,mpnet: the text tokens from one model and the S-BERT vector from another."""
+    from el3dd_core.encoders import build, text
+
+    monkeypatch.setattr(text, "load_sbert", lambda name: f"sbert:{name}")
+    assert build.text_encoders("sbert", "minilm, mpnet") == ("sbert:minilm", "sbert:mpnet")
+    assert build.text_encoders("sbert", "minilm") == ("sbert:minilm",)
+    with pytest.raises(EncoderError, match="distinct models"):
+        build.text_encoders("sbert", "minilm,minilm")
+    with pytest.raises(EncoderError, match="distinct models"):
+        build.text_encoders("sbert", ",")
+
+
+@pytest.mark.skipif(not paper_sbert.available(), reason="the paper-sbert wheels are not installed")
+def test_a_dataset_holds_minilm_tokens_and_the_paper_sbert(tmp_path, desk_data):
+    """The desk ablation's data: MiniLM as the text tokens and all-mpnet-base-v2 as the S-BERT vector."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from el3dd_cli.main import app
+
+    r = CliRunner().invoke(app, ["preprocess", str(desk_data[0]), "--out", str(tmp_path / "h5"), "--sbert-model", "minilm,mpnet"])
+    assert r.exit_code == 0, r.output
+    names = json.loads((tmp_path / "h5" / "meta.json").read_text())["embeddings"]
+    assert len(names) == 2 and "MiniLM" in names[0] and "mpnet" in names[1]

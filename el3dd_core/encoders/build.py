@@ -21,12 +21,24 @@ def text_encoder_names(names: str) -> list[str]:
 
 
 def text_encoders(names: str, sbert_model: str, clip_model: str = "ViT-B-32", clip_weights: str = "openai") -> tuple:
-    """The encoders ``names`` lists, loaded. ``clip_weights`` "random": untrained (tests)."""
+    """The encoders ``names`` lists, loaded. ``sbert_model`` may be a comma list ("minilm,mpnet"): each model
+    is one S-BERT embedding of the dataset, so that a policy can read one as its text tokens and another as
+    its S-BERT vector (``--set text_embedding=... --set sbert_embedding=...``). ``clip_weights`` "random":
+    untrained (tests)."""
+    from el3dd_core.encoders.errors import EncoderError
     from el3dd_core.encoders.text import ClipTextEncoder, load_sbert
 
     chosen = text_encoder_names(names)
-    return tuple(load_sbert(sbert_model) if n == "sbert" else ClipTextEncoder(clip_model, None if clip_weights == "random" else clip_weights)
-                 for n in chosen)
+    models = [m.strip() for m in sbert_model.split(",") if m.strip()]
+    if "sbert" in chosen and (not models or len(set(models)) != len(models)):
+        raise EncoderError(f"--sbert-model: give one model or a comma list of distinct models, got {sbert_model!r}")
+    encoders = []
+    for n in chosen:
+        if n == "sbert":
+            encoders.extend(load_sbert(m) for m in models)
+        else:
+            encoders.append(ClipTextEncoder(clip_model, None if clip_weights == "random" else clip_weights))
+    return tuple(encoders)
 
 
 def feature_trunk(name: str, weights: str, lseg_size: str = "full"):
