@@ -413,3 +413,13 @@ def test_latent_training_reaches_the_noise_sampling_starts_from():
     assert legacy.latent_scheduler.beta_schedule == "scaled_linear" and legacy.latent_scheduler.clip_sample_range is None
     t, _, _ = m.draw_noise(4096, torch.Generator().manual_seed(0))
     assert int(t.max()) == m.latent_scheduler.cfg.num_train_timesteps - 1
+
+
+def test_the_default_sbert_embedding_is_not_the_text_tokens(two_sbert_data, tmp_path):
+    """A dataset with two sentence models (--sbert-model minilm,mpnet): with no names given, the text tokens
+    are the first and the sbert component reads the other, not the first joined with itself."""
+    data, names = two_sbert_data
+    cfg = TrainConfig(steps=1, batch_size=2, checkpoint_every=0, val_every=0, val_fraction=0.0, seed=0, components=("sbert",))
+    train(data, tmp_path / "r", cfg, policy_config=PolicyConfig(**TINY_POLICY))
+    processor = json.loads((tmp_path / "r" / "final" / "processor.json").read_text())
+    assert processor["text_embedding"] == names[0] and processor["sbert_embedding"] == names[1]

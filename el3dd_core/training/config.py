@@ -39,7 +39,8 @@ class TrainConfig:
     text_embedding: an embedding name of the dataset (``meta.json["embeddings"]``); None = the first
         CLIP one, else the first.
     components: the EL3DD components on top of the baseline: any of "sbert", "lseg".
-    sbert_embedding: the S-BERT embedding used by the sbert component; None = the first S-BERT one.
+    sbert_embedding: the S-BERT embedding used by the sbert component; None = the first S-BERT one other
+        than ``text_embedding``, else the first S-BERT one.
     vae: a train-vae folder: diffusion then runs in its latent space.
     feature_cache: a backbone id under ``DATA/features/`` (``el3dd preprocess --feature-cache``):
         the frozen trunk's features are read instead of computed. Needs augment "none".

@@ -178,7 +178,10 @@ def prepare_data(data: Path, cfg: TrainConfig, pcfg: PolicyConfig) -> RunData:
     sbert = None
     if "sbert" in cfg.components:
         sbert_names = [n for n in names if n.startswith("sbert")]
-        sbert = cfg.sbert_embedding or (sbert_names[0] if sbert_names else None)
+        # Default: an S-BERT embedding other than the text tokens' where the dataset has one (MiniLM tokens
+        # beside all-mpnet-base-v2: --sbert-model minilm,mpnet), since S-BERT joined with itself adds nothing.
+        others = [n for n in sbert_names if n != text]
+        sbert = cfg.sbert_embedding or (others or sbert_names or [None])[0]
         if sbert is None or sbert not in sbert_names:
             raise DataError(f"{data}: the sbert component needs an S-BERT embedding (have: {', '.join(names) or 'none'}); "
                             "preprocess with --text-encoders sbert,clip")
