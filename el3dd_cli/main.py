@@ -37,17 +37,26 @@ def collect(
     instructions: str = typer.Option("calvin", "--instructions",
                                      help="Annotation sentences: calvin (CALVIN's training sentences) or desk (el3dd's "
                                           "paraphrases); never the sentences evaluate gives."),
+    env: str = typer.Option("desk", "--env", help="desk (built in) or calvin (calvin_env, installed)."),
+    calvin_config: str = typer.Option(None, "--calvin-config",
+                                      help="--env calvin: a CALVIN split folder or hydra yaml (default: calvin_env's own config)."),
 ) -> None:
-    """Record scripted-expert chains on the desk in CALVIN's on-disk layout (resumable)."""
+    """Record scripted-expert chains on the desk or on calvin_env in CALVIN's on-disk layout (resumable)."""
     from el3dd_core.data.collect import CollectConfig, CollectError, check_out_dir, collect as run_collect
+    from el3dd_core.evaluation.env_base import EnvError
 
     if workers < 1:
         fail(f"--workers must be >= 1, got {workers}")
     try:
         cfg = CollectConfig(episodes=episodes, seed=seed, chain_length=chain_length, subtask_steps=subtask_steps,
-                            segment_end=segment_end, recoveries=recoveries, instructions=instructions)
+                            segment_end=segment_end, recoveries=recoveries, instructions=instructions, env=env,
+                            calvin_config=calvin_config)
+        if cfg.env == "calvin":
+            from el3dd_core.evaluation.calvin_adapter import check_calvin
+
+            check_calvin(cfg.calvin_config)
         check_out_dir(out, cfg)
-    except CollectError as e:
+    except (CollectError, EnvError) as e:
         fail(str(e))
     with progress_bar() as progress:
         bar = progress.add_task("collect", total=episodes, info="")

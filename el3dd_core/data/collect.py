@@ -1,4 +1,8 @@
-"""``el3dd collect``: scripted-expert chains on the desk, recorded in CALVIN's on-disk layout.
+"""``el3dd collect``: scripted-expert chains on the desk or on calvin_env, recorded in CALVIN's on-disk layout.
+
+The simulator is an evaluation env (``evaluation/envs.py``: the desk, or calvin_env through its adapter):
+the expert reads its privileged state (``expert_world()``), every step renders the static and gripper
+cameras, and the simulator's own oracle (calvin_env's ``Tasks`` on calvin_env) says where a subtask is done.
 
 Layout written (CALVIN's dataset layout, mees/calvin ``dataset/README.md``): ``episode_%07d.npz``
 per control step with CALVIN's keys,
@@ -65,6 +69,9 @@ class CollectConfig:
         CALVIN's validation sentences, which ``evaluate`` gives by default) or "desk" (el3dd's ten
         paraphrases per task; never its held-out sentences, which ``evaluate --instructions desk`` gives).
         Only the sentences depend on it: the chains, start states and frames are the same.
+    env: "desk" (the built-in desk) or "calvin" (calvin_env, installed; scene D: CALVIN's evaluation scene).
+    calvin_config: a CALVIN split folder or hydra yaml to build calvin_env from (default: calvin_env's own
+        data-collection config), as ``el3dd evaluate --calvin-config``.
     """
 
     episodes: int
@@ -74,8 +81,16 @@ class CollectConfig:
     segment_end: str = "success"
     recoveries: float = 0.0
     instructions: str = "calvin"
+    env: str = "desk"
+    calvin_config: str | None = None
 
     def __post_init__(self):
+        from el3dd_core.evaluation.envs import ENV_NAMES
+
+        if self.env not in ENV_NAMES:
+            raise CollectError(f"--env must be {' or '.join(ENV_NAMES)}, got {self.env!r}")
+        if self.calvin_config is not None and self.env != "calvin":
+            raise CollectError("--calvin-config applies to --env calvin only")
         if self.instructions not in INSTRUCTION_SETS:
             raise CollectError(f"--instructions must be {' or '.join(INSTRUCTION_SETS)}, got {self.instructions!r}")
         if not 0.0 <= self.recoveries <= 1.0:
@@ -122,24 +137,33 @@ _TACTILE_RGB = np.zeros((160, 120, 6), np.uint8)
 _TACTILE_DEPTH = np.zeros((160, 120, 2), np.float32)
 
 
+CAMERAS_RECORDED = ("static", "gripper")
+SCENE_INFO_KEY = {"desk": "desk", "calvin": "calvin_scene_D"}  # scene_info.npy's key: CALVIN names its scene
+
+
+def make_collect_env(cfg: CollectConfig):
+    from el3dd_core.evaluation.envs import make_env
+
+    return make_env(cfg.env, cfg.calvin_config)
+
+
 def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
-    """Roll out episode ``index`` and write its frames; returns its metadata (also saved)."""
-    from el3dd_core.sim import layout as L
-    from el3dd_core.sim.desk_env import DeskEnv
+    """Roll out episode ``index`` and write its frames; returns its metadata (also saved). ``env``: an
+    evaluation env of ``cfg.env`` to reuse (one is built and closed otherwise)."""
     from el3dd_core.sim.expert import Expert
-    from el3dd_core.tasks.oracle import completed_tasks
 
     rng = np.random.default_rng([cfg.seed, index])
     state, chain = sample_chain(rng, cfg.chain_length)
-    robot_obs, scene_obs = state_to_scene_obs(state, L.DESK_SPOTS)
-    # Vary the block yaws beyond CALVIN's hashed draw so that training sees more than 192 layouts.
-    for i in range(3):
-        scene_obs[11 + 6 * i] = rng.uniform(np.pi / 2 - np.pi / 8, np.pi / 2 + np.pi / 8)
     own_env = env is None
-    env = env or DeskEnv(render=("static", "gripper"))
+    env = env or make_collect_env(cfg)
     try:
-        obs = env.reset(robot_obs, scene_obs)
-        expert = Expert(env, push_travel=MOTION_PUSH_TRAVEL if cfg.segment_end == "motion" else Expert.PUSH_TRAVEL)
+        robot_obs, scene_obs = state_to_scene_obs(state, env.spots)
+        # Vary the block yaws beyond CALVIN's hashed draw so that training sees more than 192 layouts.
+        for i in range(3):
+            scene_obs[11 + 6 * i] = rng.uniform(np.pi / 2 - np.pi / 8, np.pi / 2 + np.pi / 8)
+        env.reset(robot_obs, scene_obs)
+        obs = env.observe(CAMERAS_RECORDED)
+        expert = Expert(env.expert_world(), push_travel=MOTION_PUSH_TRAVEL if cfg.segment_end == "motion" else Expert.PUSH_TRAVEL)
         first = index * FRAMES_PER_EPISODE
         frame = first
         annotations = []
@@ -147,7 +171,7 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
         # The misses draw from their own stream, so the chains and sentences are those of recoveries=0.
         miss_rng = np.random.default_rng([cfg.seed, index, 1])
 
-        def play(actions, task, start_snap, budget) -> tuple[int, int | None]:
+        def play(actions, task, start, budget) -> tuple[int, int | None]:
             """Record and execute up to ``budget`` actions; (steps, the last frame that left the task done)."""
             nonlocal frame, obs
             steps, last_done, previous = 0, None, None
@@ -157,7 +181,8 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
                 if cfg.segment_end == "motion" and last_done is not None and _holds(action, previous):
                     break  # done, and the motion it was done in has come to rest
                 previous = action
-                pos, euler, g = env.parse_action(action)
+                pos, euler, g = (np.asarray(action[0], dtype=float), np.asarray(action[1], dtype=float),
+                                 float(np.asarray(action[2]).reshape(-1)[0]))  # the expert's absolute actions
                 robot = obs["robot_obs"]
                 np.savez_compressed(
                     _frame_path(out, frame),
@@ -169,24 +194,25 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
                 )
                 frame += 1
                 steps += 1
-                obs, _, _, info = env.step(action)
-                if task in completed_tasks(start_snap, info["snapshot"], [task]):
+                env.step(action)
+                obs = env.observe(CAMERAS_RECORDED)
+                if env.completed(start, task):
                     last_done = frame - 1
                     if cfg.segment_end == "success":
                         break
             return steps, last_done
 
         for task in chain:
-            start_snap, start_frame = env.snapshot(), frame
-            expert._gripper = env.gripper_action
+            start, start_frame = env.task_state(), frame
+            expert._gripper = expert.env.gripper_action
             offset = expert.miss_offset(task, miss_rng) if miss_rng.random() < cfg.recoveries else None
             if offset is None:
-                _, last_done = play(expert.actions(task), task, start_snap, cfg.subtask_steps)
+                _, last_done = play(expert.actions(task), task, start, cfg.subtask_steps)
             else:  # the miss is recorded but left out of the annotation, which starts on the empty, closed gripper
-                used, last_done = play(expert.missed_grasp(task, offset), task, start_snap, cfg.subtask_steps)
+                used, last_done = play(expert.missed_grasp(task, offset), task, start, cfg.subtask_steps)
                 if last_done is None:
                     start_frame = frame
-                    _, last_done = play(expert.recover(task), task, start_snap, cfg.subtask_steps - used)
+                    _, last_done = play(expert.recover(task), task, start, cfg.subtask_steps - used)
                 else:  # the miss itself did the task (never seen so far): an ordinary demonstration
                     offset = None
             if last_done is None:
@@ -202,9 +228,14 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
             env.close()
 
 
+_ENV = {}  # a pool worker's env, built once per process (calvin_env takes seconds to build)
+
+
 def _worker(args) -> dict:
     out, cfg, index = args
-    return record_episode(Path(out), cfg, index)
+    if cfg.env not in _ENV:
+        _ENV[cfg.env] = make_collect_env(cfg)
+    return record_episode(Path(out), cfg, index, env=_ENV[cfg.env])
 
 
 LEGACY_INSTRUCTIONS = "desk"  # what a manifest from before --instructions was annotated with
@@ -226,6 +257,9 @@ def check_out_dir(out: Path, cfg: CollectConfig) -> None:
             raise CollectError(f"{out}: holds a different dataset ({manifest.name} says seed={have.get('seed')}, "
                                f"chain_length={have.get('chain_length')}, segment_end={have.get('segment_end', 'success')}, "
                                f"recoveries={have.get('recoveries', 0.0)}); choose another --out")
+        if have.get("env", "desk") != cfg.env:
+            raise CollectError(f"{out}: holds a dataset collected on --env {have.get('env', 'desk')} ({manifest.name}), "
+                               f"not {cfg.env}; choose another --out")
         had = have.get("instructions", LEGACY_INSTRUCTIONS)
         if had != cfg.instructions:
             raise CollectError(f"{out}: holds a dataset annotated with --instructions {had} ({manifest.name}), "
@@ -251,11 +285,16 @@ def collect(out: str | os.PathLike, cfg: CollectConfig, workers: int = 1,
         if on_episode:
             on_episode(m)
     if workers <= 1:
-        for i in todo:
-            m = record_episode(out, cfg, i)
-            done[i] = m
-            if on_episode:
-                on_episode(m)
+        env = make_collect_env(cfg) if todo else None
+        try:
+            for i in todo:
+                m = record_episode(out, cfg, i, env=env)
+                done[i] = m
+                if on_episode:
+                    on_episode(m)
+        finally:
+            if env is not None:
+                env.close()
     else:
         import multiprocessing as mp
 
@@ -265,7 +304,7 @@ def collect(out: str | os.PathLike, cfg: CollectConfig, workers: int = 1,
                 if on_episode:
                     on_episode(m)
     metas = [done[i] for i in sorted(done) if i < cfg.episodes]
-    write_index(out, metas)
+    write_index(out, metas, cfg.env)
     return summarize(metas)
 
 
@@ -294,7 +333,7 @@ def _sentence_embeddings(sentences: list[str]) -> np.ndarray | None:
     return model.encode(sentences)[:, None, :]
 
 
-def write_index(out: Path, metas: list[dict]) -> None:
+def write_index(out: Path, metas: list[dict], env: str = "desk") -> None:
     """CALVIN's index files, from the finished episodes (all written atomically)."""
     from el3dd_core.calvin_scene import CAMERAS, STATIC_T_WORLD_CAM, T_TCP_CAM
 
@@ -304,7 +343,7 @@ def write_index(out: Path, metas: list[dict]) -> None:
     with atomic_path(out / "ep_lens.npy", ".npy") as tmp:
         np.save(tmp, ranges[:, 1] - ranges[:, 0] + 1)
     with atomic_path(out / "scene_info.npy", ".npy") as tmp:
-        np.save(tmp, {"desk": [int(ranges[:, 0].min()), int(ranges[:, 1].max())]} if len(ranges) else {})
+        np.save(tmp, {SCENE_INFO_KEY[env]: [int(ranges[:, 0].min()), int(ranges[:, 1].max())]} if len(ranges) else {})
     anns = [a for m in metas for a in m["annotations"]]
     lang = {"ann": [a["ann"] for a in anns], "task": [a["task"] for a in anns]}
     emb = _sentence_embeddings(lang["ann"]) if anns else None

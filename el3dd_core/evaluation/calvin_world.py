@@ -33,8 +33,8 @@ BLOCK_COLORS = ("red", "blue", "pink")
 CALVIN_D = ExpertGeometry(
     handles={
         "drawer_link": Handle((0.0, 0.058, 0.248), yaw=0.0),
-        "slide_link": Handle((0.14, 0.0, 0.0), yaw=np.pi / 2),
-        "switch_link": Handle((0.0, 0.0, 0.0), yaw=0.0, tilt=-0.35),
+        "slide_link": Handle((0.14, 0.067, 0.0733), yaw=np.pi / 2),  # the top end of its slanted bar
+        "switch_link": Handle((0.0, 0.0462, -0.008), yaw=0.0, tilt=0.35),  # on its 12 cm bar
     },
     slider_travel=0.27,
     drawer_travel=0.20,
@@ -49,6 +49,7 @@ CALVIN_D = ExpertGeometry(
     shelf_spots=(CALVIN_SPOTS.block_slider_left, CALVIN_SPOTS.block_slider_right),
     shelf_x=(-0.27, 0.06),  # the hand reaches 9.5 cm to either side: the cabinet walls are at -0.37 and 0.16
     low_tcp_y_max=0.08,  # the cabinet's top beam starts at y = 0.135, z = 0.628
+    shelf_grasp_tilt=np.deg2rad(20.0),
     door_x_at_zero=0.04,
     door_half_width=0.145,
     door_clearance=0.10,

@@ -102,12 +102,10 @@ class Expert:
     def pick(self, color: str, lift: float = 0.1) -> Iterator[tuple]:
         pos, yaw = self.block(color)
         shelf = pos[1] > self.geo.table_y_max
-        # Under a cabinet beam the hand keeps its long axis along x (a turned hand reaches the beam); the
-        # fingers' squeeze turns the block (CALVIN's shelf yaws are within 22.5 degrees of it).
-        beam = shelf and np.isfinite(self.geo.low_tcp_y_max)
-        rot = down_quat(NEUTRAL_YAW if beam else grasp_yaw(yaw))
+        rot = down_quat(grasp_yaw(yaw))
+        if shelf and self.geo.shelf_grasp_tilt:  # lean the hand back, its top towards the robot, clear of what is above the shelf's back
+            rot = Rotation.from_euler("x", self.geo.shelf_grasp_tilt) * rot
         grasp = pos + np.array([0.0, 0.0, self.geo.block_grasp_dz])
-        grasp[1] = max(min(grasp[1], self.geo.low_tcp_y_max), pos[1] - 0.015)  # clear of the cabinet's top beam
         lo, hi = self.geo.shelf_x
         if shelf and not lo <= grasp[0] <= hi:
             # A shelf block near a cabinet wall: the hand, 0.2 m long along the closing axis, would hit the

@@ -49,9 +49,9 @@ class ExpertGeometry:
     drawer_push_end_y: where push_into_drawer's hand stops (the block is over the drawer by then).
     shelf_spots: (left, right) shelf spots; shelf_x: the TCP x range on the shelf where the hand clears the
         cabinet's walls (blocks are placed within it; one picked outside it is grasped with a tilted hand);
-    low_tcp_y_max: the farthest y the TCP may take down at a shelf
-        block (the hand reaches 4.5 cm behind it, and a cabinet beam may be there: the grasp moves
-        forward along the block, by at most 1.5 cm);
+    low_tcp_y_max: the farthest y the TCP may place a block at on the shelf (the hand reaches
+        4.5 cm behind it, and a cabinet beam may be there); shelf_grasp_tilt: a shelf block is grasped with
+        the hand leant back by this angle about x (rad), its top towards the robot, for the same beam;
     door_x_at_zero / door_half_width: the door's centre x at slider 0 (it moves to -x) and its half width;
         door_clearance: how far from the door's edge a placed block's TCP stays (the hand reaches ~0.1 m
         along its closing axis). shelf_entry_y: None, a held block is carried to the shelf over the door;
@@ -78,6 +78,7 @@ class ExpertGeometry:
     drawer_push_end_y: float = -0.30
     shelf_spots: tuple = (L.DESK_SPOTS.block_slider_left, L.DESK_SPOTS.block_slider_right)
     low_tcp_y_max: float = float("inf")
+    shelf_grasp_tilt: float = 0.0
     shelf_entry_y: float | None = None
     door_clearance: float = 0.05
     shelf_x: tuple[float, float] = (-0.32, 0.14)
