@@ -131,6 +131,13 @@ def test_cli_bad_input_is_one_line(tmp_path):
                         "--instructions", "paraphrases"], capture_output=True, text=True)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 1 and len(lines) == 1 and "--instructions must be calvin or desk" in lines[0]
+    for extra, problem in ((["--env", "gazebo"], "--env must be desk or calvin"),
+                           (["--calvin-config", str(tmp_path)], "--calvin-config applies to --env calvin only")):
+        r = subprocess.run([sys.executable, "-m", "el3dd_cli.main", "collect", "--out", str(tmp_path / "n"), "--episodes", "1",
+                            *extra], capture_output=True, text=True)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 1 and len(lines) == 1 and problem in lines[0], r.stderr
+    assert not (tmp_path / "n").exists()
 
 
 def test_skill_segments_run_past_success_on_the_same_frames(dataset, tmp_path):
