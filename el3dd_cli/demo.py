@@ -1,4 +1,4 @@
-"""``el3dd demo``: one command from nothing to a trained, evaluated EL3DD policy on the desk."""
+"""``el3dd demo``: one command from nothing to a trained, evaluated EL3DD policy on the desk (or calvin_env)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,9 @@ def demo(
     out: Path = typer.Option(Path("el3dd-demo"), "--out", help="Folder for every stage's output; run again to resume."),
     workers: int = typer.Option(2, "--workers", help="Simulator processes for collect and evaluate."),
     chains: int = typer.Option(20, "--chains", help="CALVIN-protocol chains to evaluate."),
+    env: str = typer.Option("desk", "--env", help="desk (built in) or calvin (calvin_env, installed)."),
+    calvin_config: str = typer.Option(None, "--calvin-config",
+                                      help="--env calvin: a CALVIN split folder or hydra yaml (default: calvin_env's own config)."),
 ) -> None:
     """Collect, preprocess, train the VAE and the EL3DD policy, evaluate, record: no downloads."""
     from el3dd_core.data.calvin_split import DataError
@@ -22,12 +25,18 @@ def demo(
     from el3dd_core.demo import DemoConfig, run_demo
     from el3dd_core.encoders.text import EncoderError
 
+    from el3dd_core.evaluation.env_base import EnvError
+
     try:
-        cfg = DemoConfig(minutes=minutes, workers=workers, chains=chains)
-    except ValueError as e:
+        cfg = DemoConfig(minutes=minutes, workers=workers, chains=chains, env=env, calvin_config=calvin_config)
+        if cfg.env == "calvin":  # before minutes of work: calvin_env installed, with its conf/ and data/, scene D
+            from el3dd_core.evaluation.calvin_adapter import check_calvin
+
+            check_calvin(cfg.calvin_config)
+    except (ValueError, EnvError) as e:
         fail(str(e))
     fit = "" if cfg.train_minutes is not None else " (less on a machine slower than the budget assumes)"
-    console.print(f"el3dd demo: {cfg.episodes} episodes, up to {cfg.max_train_minutes:g} min of training{fit}, "
+    console.print(f"el3dd demo on {cfg.env}: {cfg.episodes} episodes, up to {cfg.max_train_minutes:g} min of training{fit}, "
                   f"{cfg.chains} chains -> {out}")
     with progress_bar() as progress:
         def stage(name: str, total: int | None):

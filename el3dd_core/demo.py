@@ -1,4 +1,4 @@
-"""``el3dd demo``: the whole pipeline on the desk, from nothing to a results table, in one command.
+"""``el3dd demo``: the whole pipeline on the desk (or on calvin_env), from nothing to a results table, in one command.
 
 collect (annotated with CALVIN's training sentences) -> preprocess -> train-vae -> train-ldm (EL3DD
 latent + sbert, desk-cpu) -> evaluate on CALVIN-protocol chains, each subtask told CALVIN's validation
@@ -17,6 +17,11 @@ episodes, about two demonstrations per task, because more data had not helped th
 recipes (200 episodes against 30); the hour's recipe now (paraphrased instructions, several
 noise draws, paced execution) was measured on 200 episodes, and collecting is now cheap (~4.7 s per
 episode on two workers), so the demo spends the time the budget had left on data.
+
+``env="calvin"`` runs every simulator stage in calvin_env instead (collect and evaluate; its scene D, its
+own oracle). calvin_env renders its two cameras in ~65 ms a step, and collecting renders every step, so an
+episode costs about five desk episodes: the data is one episode per worker and two minutes, and the
+evaluation's estimate is a smaller share of a collected episode's time (evaluation renders once per plan).
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ class DemoConfig:
     recipe: what the VAE and the policy train with (``el3dd_core.recipes``): everything but the time
     budget is the recipe's, and evaluation runs the policy's plans at its own pace, its EMA weights
     when it trained with them.
+    env: "desk" or "calvin" (calvin_env, installed); calvin_config: its ``--calvin-config``.
     """
 
     minutes: float = 30.0
@@ -55,8 +61,21 @@ class DemoConfig:
     vae_steps: int | None = None
     chain_length: int = 5
     recipe: str = "desk-cpu"
+    env: str = "desk"
+    calvin_config: str | None = None
+
+    # Per env: collected episodes per worker-minute of the budget, and evaluated chain seconds per collected
+    # episode second (see training_minutes).
+    EPISODES_PER_WORKER_MINUTE = {"desk": 1.0, "calvin": 0.5}
+    EVAL_PER_COLLECT = {"desk": 2.0, "calvin": 0.6}
 
     def __post_init__(self):
+        from el3dd_core.evaluation.envs import ENV_NAMES
+
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"--env must be {' or '.join(ENV_NAMES)}, got {self.env!r}")
+        if self.calvin_config is not None and self.env != "calvin":
+            raise ValueError("--calvin-config applies to --env calvin only")
         if self.minutes <= 0:
             raise ValueError(f"--minutes must be positive, got {self.minutes}")
         if self.workers < 1 or self.chains < 1:
@@ -67,21 +86,22 @@ class DemoConfig:
         if self.vae_steps is not None and self.vae_steps < 1:
             raise ValueError(f"vae_steps must be >= 1, got {self.vae_steps}")
         if self.episodes is None:  # see the module docstring
-            self.episodes = max(2, int(self.minutes * self.workers))
+            self.episodes = max(2, int(self.minutes * self.workers * self.EPISODES_PER_WORKER_MINUTE[self.env]))
         if self.train_minutes is not None and not self.train_minutes > 0:
             raise ValueError(f"train_minutes must be positive or None, got {self.train_minutes}")
 
     def training_minutes(self, spent_s: float, collect_s_per_episode: float) -> float:
         """The policy's training time: ``train_minutes`` when set, else what the budget leaves after
         ``spent_s`` (the stages before training) and the evaluation's estimate, at most half the budget
-        and at least a minute. Why the estimate is 2 x a collected episode's seconds per chain: both are
-        the simulator's stepping on the same workers; the machine the demo was tuned on took 7.8 s per
-        evaluated (paced) chain against 4.5 s per collected episode. Plus 30 s for the recording, and 45 s for
+        and at least a minute. Why the estimate is 2 x a collected episode's seconds per chain on the desk:
+        both are the simulator's stepping on the same workers; the machine the demo was tuned on took 7.8 s
+        per evaluated (paced) chain against 4.5 s per collected episode. On calvin_env, 0.6 x: collecting
+        renders every step, evaluation once per plan. Plus 30 s for the recording, and 45 s for
         what no stage times (start-up, loading models between stages, exit): a measured demo spent 44.5 s of its
         29.85 minutes outside its stages, so without them the demo ended on its budget's edge."""
         if self.train_minutes is not None:
             return self.train_minutes
-        reserve_s = max(120.0, 2.0 * self.chains * collect_s_per_episode) + 30.0 + 45.0
+        reserve_s = max(120.0, self.EVAL_PER_COLLECT[self.env] * self.chains * collect_s_per_episode) + 30.0 + 45.0
         left_min = (60 * self.minutes - spent_s - reserve_s) / 60
         cap = self.max_train_minutes
         return max(min(1.0, cap), min(cap, left_min))
@@ -181,12 +201,13 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
 
     # 1. demonstrations
     instructions = _instruction_set(out / "raw")
-    ccfg = CollectConfig(episodes=cfg.episodes, seed=cfg.seed, chain_length=cfg.chain_length, instructions=instructions)
+    ccfg = CollectConfig(episodes=cfg.episodes, seed=cfg.seed, chain_length=cfg.chain_length, instructions=instructions,
+                         env=cfg.env, calvin_config=cfg.calvin_config)
     check_out_dir(out / "raw", ccfg)
     tick = stage("collect", cfg.episodes)
     with _timed(summary, "collect", summary_path):
         s = collect(out / "raw", ccfg, workers=cfg.workers, on_episode=lambda meta: tick(1))
-    note(f"collect: {s['episodes']} expert episodes, {s['frames']} frames, {s['successful_subtasks']} annotated subtasks")
+    note(f"collect: {s['episodes']} expert episodes on {cfg.env}, {s['frames']} frames, {s['successful_subtasks']} annotated subtasks")
 
     # 2. preprocess with the sentence encoder
     encoder, why = sentence_encoder()
@@ -241,7 +262,7 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
     policy = policy_folder(run)  # final_ema when the run trained with the EMA, else final
     summary["policy"] = str(policy)
     ecfg = EvalConfig(policy=str(policy), chains=cfg.chains, step_budget=cfg.step_budget, seed=cfg.seed, record=(0,),
-                      instructions=instructions)
+                      instructions=instructions, env=cfg.env, calvin_config=cfg.calvin_config)
     pace = ecfg.resolved_plan_pace()
     tick = stage("evaluate", cfg.chains)
     with _timed(summary, "evaluate", summary_path):
@@ -259,6 +280,6 @@ def run_demo(out: str | Path, cfg: DemoConfig, stage: Callable[[str, int | None]
         with _timed(summary, "visualize", summary_path):
             visualize(ep, VisualizeConfig(point_stride=8), save=rrd, on_frame=lambda t: tick(1))
     note(f"visualize: {rrd} (open it with: rerun {rrd})")
-    summary.update(out=str(out), minutes=cfg.minutes, episodes=cfg.episodes, recording=str(rrd))
+    summary.update(out=str(out), env=cfg.env, minutes=cfg.minutes, episodes=cfg.episodes, recording=str(rrd))
     write_json(summary_path, summary)
     return summary

@@ -119,3 +119,39 @@ def test_a_demo_collected_before_the_instruction_sets_resumes_with_the_desks(tmp
     assert _instruction_set(raw) == "desk"
     (raw / "collect.json").write_text(json.dumps({"format": "el3dd-collect/1", "seed": 0, "instructions": "calvin"}))
     assert _instruction_set(raw) == "calvin"
+
+
+def test_demo_on_calvin_derives_its_budget_and_refuses_bad_env():
+    cfg = DemoConfig(minutes=40, env="calvin")
+    assert cfg.episodes == 40 and cfg.max_train_minutes == 20  # one calvin_env episode costs about five desk ones
+    with pytest.raises(ValueError, match="--env must be desk or calvin"):
+        DemoConfig(env="gazebo")
+    with pytest.raises(ValueError, match="--calvin-config applies to --env calvin only"):
+        DemoConfig(calvin_config="/data/task_D_D/validation")
+
+
+def test_demo_on_calvin_without_calvin_env_says_what_to_install(tmp_path, monkeypatch):
+    import sys
+
+    from typer.testing import CliRunner
+
+    from el3dd_cli.main import app
+
+    monkeypatch.setitem(sys.modules, "calvin_env", None)  # as on a machine without it
+    r = CliRunner().invoke(app, ["demo", "--env", "calvin", "--out", str(tmp_path / "d")])
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code == 1 and len(lines) == 1 and "calvin_env is not installed" in lines[0] and "pip install" in lines[0]
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.slow
+def test_demo_runs_on_calvin(tmp_path, monkeypatch):
+    """Every stage in calvin_env, shrunk: its expert's data, its oracle's evaluation."""
+    pytest.importorskip("calvin_env")
+    monkeypatch.setenv("EL3DD_CACHE", str(tmp_path / "cache"))
+    cfg = DemoConfig(minutes=1, workers=1, chains=1, step_budget=20, episodes=1, train_minutes=0.1, vae_steps=20,
+                     chain_length=2, env="calvin")
+    s = run_demo(tmp_path / "demo", cfg, lambda name, total: (lambda n=1, **info: None), lambda line: None)
+    assert s["env"] == "calvin" and s["results"]["chains"] == 1 and (tmp_path / "demo" / "chain_0000.rrd").exists()
+    assert json.loads((tmp_path / "demo" / "raw" / "collect.json").read_text())["env"] == "calvin"
+    assert json.loads((tmp_path / "demo" / "eval" / "eval_config.json").read_text())["env"] == "calvin"
