@@ -1,1 +1,1 @@
-"""Data: recording desk demonstrations in CALVIN's on-disk layout."""
+"""Data: recording expert demonstrations (on the desk or calvin_env) in CALVIN's on-disk layout, and reading them back."""
