@@ -25,14 +25,11 @@ def demo(
     from el3dd_core.demo import DemoConfig, run_demo
     from el3dd_core.encoders.text import EncoderError
 
-    from el3dd_core.evaluation.env_base import EnvError
+    from el3dd_core.evaluation.envs import EnvError, check_env
 
     try:
         cfg = DemoConfig(minutes=minutes, workers=workers, chains=chains, env=env, calvin_config=calvin_config)
-        if cfg.env == "calvin":  # before minutes of work: calvin_env installed, with its conf/ and data/, scene D
-            from el3dd_core.evaluation.calvin_adapter import check_calvin
-
-            check_calvin(cfg.calvin_config)
+        check_env(cfg.env, cfg.calvin_config)  # before minutes of work: calvin_env installed, scene D
     except (ValueError, EnvError) as e:
         fail(str(e))
     fit = "" if cfg.train_minutes is not None else " (less on a machine slower than the budget assumes)"

@@ -43,7 +43,7 @@ def collect(
 ) -> None:
     """Record scripted-expert chains on the desk or on calvin_env in CALVIN's on-disk layout (resumable)."""
     from el3dd_core.data.collect import CollectConfig, CollectError, check_out_dir, collect as run_collect
-    from el3dd_core.evaluation.env_base import EnvError
+    from el3dd_core.evaluation.envs import EnvError, check_env
 
     if workers < 1:
         fail(f"--workers must be >= 1, got {workers}")
@@ -51,10 +51,7 @@ def collect(
         cfg = CollectConfig(episodes=episodes, seed=seed, chain_length=chain_length, subtask_steps=subtask_steps,
                             segment_end=segment_end, recoveries=recoveries, instructions=instructions, env=env,
                             calvin_config=calvin_config)
-        if cfg.env == "calvin":
-            from el3dd_core.evaluation.calvin_adapter import check_calvin
-
-            check_calvin(cfg.calvin_config)
+        check_env(cfg.env, cfg.calvin_config)  # before minutes of work: calvin_env installed, scene D
         check_out_dir(out, cfg)
     except (CollectError, EnvError) as e:
         fail(str(e))

@@ -67,15 +67,12 @@ class DemoConfig:
     # Per env: collected episodes per worker-minute of the budget, and evaluated chain seconds per collected
     # episode second (see training_minutes).
     EPISODES_PER_WORKER_MINUTE = {"desk": 1.0, "calvin": 0.5}
-    EVAL_PER_COLLECT = {"desk": 2.0, "calvin": 0.6}
+    EVAL_PER_COLLECT = {"desk": 2.0, "calvin": 0.9}
 
     def __post_init__(self):
-        from el3dd_core.evaluation.envs import ENV_NAMES
+        from el3dd_core.evaluation.envs import check_env_args
 
-        if self.env not in ENV_NAMES:
-            raise ValueError(f"--env must be {' or '.join(ENV_NAMES)}, got {self.env!r}")
-        if self.calvin_config is not None and self.env != "calvin":
-            raise ValueError("--calvin-config applies to --env calvin only")
+        check_env_args(self.env, self.calvin_config)  # an EnvError, a ValueError
         if self.minutes <= 0:
             raise ValueError(f"--minutes must be positive, got {self.minutes}")
         if self.workers < 1 or self.chains < 1:
@@ -95,8 +92,9 @@ class DemoConfig:
         ``spent_s`` (the stages before training) and the evaluation's estimate, at most half the budget
         and at least a minute. Why the estimate is 2 x a collected episode's seconds per chain on the desk:
         both are the simulator's stepping on the same workers; the machine the demo was tuned on took 7.8 s
-        per evaluated (paced) chain against 4.5 s per collected episode. On calvin_env, 0.6 x: collecting
-        renders every step, evaluation once per plan. Plus 30 s for the recording, and 45 s for
+        per evaluated (paced) chain against 4.5 s per collected episode. On calvin_env, 0.9 x: collecting
+        renders every step, evaluation once per plan (measured: 10.0 s per evaluated chain against 11.3 s
+        per collected episode on two workers). Plus 30 s for the recording, and 45 s for
         what no stage times (start-up, loading models between stages, exit): a measured demo spent 44.5 s of its
         29.85 minutes outside its stages, so without them the demo ended on its budget's edge."""
         if self.train_minutes is not None:

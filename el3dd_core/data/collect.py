@@ -85,12 +85,12 @@ class CollectConfig:
     calvin_config: str | None = None
 
     def __post_init__(self):
-        from el3dd_core.evaluation.envs import ENV_NAMES
+        from el3dd_core.evaluation.envs import EnvError, check_env_args
 
-        if self.env not in ENV_NAMES:
-            raise CollectError(f"--env must be {' or '.join(ENV_NAMES)}, got {self.env!r}")
-        if self.calvin_config is not None and self.env != "calvin":
-            raise CollectError("--calvin-config applies to --env calvin only")
+        try:
+            check_env_args(self.env, self.calvin_config)
+        except EnvError as e:
+            raise CollectError(str(e)) from None
         if self.instructions not in INSTRUCTION_SETS:
             raise CollectError(f"--instructions must be {' or '.join(INSTRUCTION_SETS)}, got {self.instructions!r}")
         if not 0.0 <= self.recoveries <= 1.0:

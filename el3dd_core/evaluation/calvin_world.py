@@ -14,9 +14,10 @@ measures the handles again on the installed calvin_env. Where it differs from th
 * the handles: the drawer's is a 24 cm bar (grasped across, fingers closing along y), the sliding
   door's a slanted bar 5.5 cm in front of the door, the switch a 12 cm bar (grasped across);
 * calvin_env's fingers reach 1.7-1.9 cm below its TCP, so the hand meets blocks and the button higher;
-* the cabinet's top is at 0.645 m (the desk's at 0.77), so a held block cannot be carried at the desk's
-  0.66 m; the door's top is at 0.685 m;
-* the drawer pulls out to y = -0.40 at most and its floor is higher.
+* a beam under the cabinet's top (y >= 0.135, z 0.628; the desk's ledge is at 0.77) is in the way of a hand
+  low on the shelf and of a block carried at the desk's 0.66 m; the door's top is at 0.685 m, above the room
+  under the beam, so blocks reach the shelf in front of the door and then low;
+* the drawer comes out from under a table edge at y = -0.18, and its floor is higher.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from el3dd_core.evaluation.env_base import EnvError, EvalEnv
 
-__all__ = ["ENV_NAMES", "DeskEvalEnv", "EnvError", "EvalEnv", "make_env"]
+__all__ = ["ENV_NAMES", "DeskEvalEnv", "EnvError", "EvalEnv", "check_env", "check_env_args", "make_env"]
 
 ENV_NAMES = ("desk", "calvin")
 
@@ -61,6 +61,24 @@ class DeskEvalEnv:
         if self.sim is not None:
             self.sim.close()
             self.sim = None
+
+
+def check_env_args(name: str, calvin_config: str | None = None) -> None:
+    """``--env`` and ``--calvin-config`` as every command takes them, checked without building anything."""
+    if name not in ENV_NAMES:
+        raise EnvError(f"--env must be {' or '.join(ENV_NAMES)}, got {name!r}")
+    if calvin_config is not None and name != "calvin":
+        raise EnvError("--calvin-config applies to --env calvin only")
+
+
+def check_env(name: str, calvin_config: str | None = None) -> None:
+    """Fail fast, before any work: the arguments, and for calvin_env its install (conf/, data/, an oracle that
+    knows the 34 tasks) and a config of scene D (``calvin_adapter.check_calvin``)."""
+    check_env_args(name, calvin_config)
+    if name == "calvin":
+        from el3dd_core.evaluation.calvin_adapter import check_calvin
+
+        check_calvin(calvin_config)
 
 
 def make_env(name: str, calvin_config: str | None = None) -> EvalEnv:

@@ -219,12 +219,9 @@ def _run_one(index: int, state: dict, chain: tuple, record_path: str | None) -> 
 def check_agent(cfg: EvalConfig) -> None:
     """Fail fast in the parent on a bad policy or simulator, before any worker starts."""
     from el3dd_core.evaluation.agents import AgentError, resolve_policy_path
-    from el3dd_core.evaluation.envs import DeskEvalEnv
+    from el3dd_core.evaluation.envs import DeskEvalEnv, check_env
 
-    if cfg.env == "calvin":
-        from el3dd_core.evaluation.calvin_adapter import check_calvin
-
-        check_calvin(cfg.calvin_config)
+    check_env(cfg.env, cfg.calvin_config)
     if cfg.policy not in REFERENCE_AGENTS:
         from el3dd_core.devices import resolve_device
         from el3dd_core.evaluation.agents import PolicyAgent
