@@ -1,4 +1,4 @@
-"""Desk quality: an EL3DD policy (latent diffusion + sbert) and the 3DDA action-space baseline, both
+"""Quality hour: an EL3DD policy (latent diffusion + sbert) and the 3DDA action-space baseline, both
 with the desk-cpu recipe (``el3dd_core.recipes``; ``--set`` tries a lever against it), trained on the
 same data for the same wall-clock budget, evaluated on CALVIN-protocol
 chains with held-out instructions (`--eval-instructions`: CALVIN's validation sentences by default, as
@@ -15,6 +15,9 @@ with the same `--work` adds the other, since finished runs and evaluations are r
 `--training in-turn` lets two such benchmarks (each its own `--work`, e.g. two variants of EL3DD) train
 side by side on a 2-core machine; mind the memory: each trainer process holds about 3.5-5 GB beside its
 `--memory-cache-gb`.
+
+`--env calvin` evaluates in calvin_env instead of the desk: on data from `el3dd collect --env calvin` that is
+the quality hour on CALVIN's simulator, on desk data it measures how a desk policy transfers.
 
     python benchmarks/desk_quality.py --data data/desk-h5 --chains 100 --out desk_quality.json
 """
@@ -102,6 +105,28 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
             + budget + sets + extra + resume)
 
 
+def evaluation_commands(args: argparse.Namespace, names: list[str], el3dd: list[str], pace) -> tuple[str, str, list[list[str]]]:
+    """The evaluate commands, policies first and then the bounds, each into its own folder under ``args.work``:
+    returns the policies' folder suffix, the bounds' suffix and the commands. Folders name what differs from
+    the first reports (desk sentences, on the desk): ``-calvin`` for CALVIN's sentences, ``-on-calvin`` for
+    calvin_env, and the candidates, pace and sampler when not the policy's own."""
+    w = args.work
+    told = ("-calvin" if args.eval_instructions == "calvin" else "") + ("-on-calvin" if args.env == "calvin" else "")
+    suffix = ((f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace}" if pace != "policy" else "")
+              + (f"-{args.sampler}" if args.sampler else "") + told)
+    options = (["--plan-pace", args.plan_pace] + (["--sampler", args.sampler] if args.sampler else [])
+               + ["--instructions", args.eval_instructions, "--env", args.env])
+    cmds = [el3dd + ["evaluate", str(w / name), "--chains", str(args.chains), "--workers", "2",
+                     "--candidates", str(args.candidates), "--seed", str(seed),
+                     "--out", str(eval_folder(w, name, suffix, seed))] + options
+            for name in names for seed in range(args.evaluations)]
+    if args.bounds == "run":
+        cmds += [el3dd + ["evaluate", ref, "--chains", str(args.bound_chains or args.chains), "--workers", "2",
+                          "--instructions", args.eval_instructions, "--env", args.env, "--out", str(w / f"eval-{ref}{told}")]
+                 for ref in ("expert", "random")]
+    return suffix, told, cmds
+
+
 def trained_config(run: Path) -> dict:
     """What a run trained with, as it saved it: its training options and its policy's config."""
     train = json.loads((run / "train_config.json").read_text())["train"]
@@ -113,7 +138,8 @@ def trained_config(run: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, required=True, help="A preprocessed desk dataset with an S-BERT embedding.")
+    ap.add_argument("--data", type=Path, required=True,
+                    help="A preprocessed dataset (the desk's or calvin_env's) with an S-BERT embedding.")
     ap.add_argument("--work", type=Path, default=Path("runs/desk_quality"), help="Runs and evaluations (resumable).")
     ap.add_argument("--minutes", type=float, default=None, help="Training budget of each policy (default: the recipe's, 60).")
     ap.add_argument("--steps", type=int, default=None,
@@ -147,6 +173,9 @@ def main() -> None:
                     help="el3dd evaluate --instructions of every evaluation: calvin (CALVIN's validation sentences) or "
                          "desk (el3dd's held-out desk sentences, what older versions told every evaluation); "
                          "calvin evaluations go to WORK/eval-NAME-calvin, desk ones to WORK/eval-NAME, no suffix.")
+    ap.add_argument("--env", default="desk", choices=("desk", "calvin"),
+                    help="el3dd evaluate --env of every evaluation: desk (built in) or calvin (calvin_env, installed); "
+                         "calvin evaluations go to WORK/eval-NAME...-on-calvin.")
     ap.add_argument("--training", default="together", choices=("together", "in-turn"),
                     help="together: both policies at once, one thread each; in-turn: each alone on two threads, "
                          "one after the other (twice the wall-clock time, each policy the whole machine).")
@@ -172,6 +201,12 @@ def main() -> None:
     batch = args.batch_size or recipe(RECIPE).training["batch_size"]
     if args.processes < 1 or batch % args.processes:
         ap.error(f"--processes {args.processes}: give 1 or more that divide the batch {batch}")
+    if args.env == "calvin":  # before an hour of training, not after it
+        from el3dd_core.evaluation.envs import EnvError, check_env
+        try:
+            check_env("calvin", None)
+        except EnvError as e:
+            ap.error(f"--env calvin: {e}")
     try:  # the overrides and the pace, checked before anything trains
         train_ldm_configs(RECIPE, overrides=collect_overrides(args.set))
         train_vae_configs(RECIPE, collect_overrides(args.vae_set))
@@ -196,23 +231,11 @@ def main() -> None:
         for cmd in train:
             _run_all([cmd], env)
     trained = time.time()
-    told = "-calvin" if args.eval_instructions == "calvin" else ""  # desk: the folders of reports from before the option
-    suffix = ((f"-k{args.candidates}" if args.candidates > 1 else "") + (f"-p{args.plan_pace}" if pace != "policy" else "")
-              + (f"-{args.sampler}" if args.sampler else "") + told)
-    options = (["--plan-pace", args.plan_pace] + (["--sampler", args.sampler] if args.sampler else [])
-               + ["--instructions", args.eval_instructions])
-    for name in names:  # one after the other, two workers each
-        for seed in range(args.evaluations):
-            _run_all([el3dd + ["evaluate", str(w / name), "--chains", str(args.chains), "--workers", "2",
-                               "--candidates", str(args.candidates), "--seed", str(seed),
-                               "--out", str(eval_folder(w, name, suffix, seed))] + options],
-                     dict(os.environ))
-    bounds = args.bound_chains or args.chains
+    suffix, told, cmds = evaluation_commands(args, names, el3dd, pace)
+    for cmd in cmds:  # one after the other, two workers each
+        _run_all([cmd], dict(os.environ))
     refs = ["expert", "random"] if args.bounds == "run" else []
-    for ref in refs:  # the bounds, one after the other, two workers each
-        _run_all([el3dd + ["evaluate", ref, "--chains", str(bounds), "--workers", "2", "--instructions", args.eval_instructions,
-                           "--out", str(w / f"eval-{ref}{told}")]],
-                 dict(os.environ))
+    bounds = args.bound_chains or args.chains
     runs = {name: trained_config(w / name) for name in names}
     first = runs[names[0]]["training"]
     report = {"benchmark": "desk_quality", "data": str(args.data), "recipe": RECIPE, "sets": args.set,
@@ -221,7 +244,7 @@ def main() -> None:
               # the levers the desk tables compare, as the runs saved them (desk_stats.py seeds reads these)
               **{k: first.get(k) for k in ("lr", "batch_size", "ema_decay", "observations", "instructions", "noise_draws",
                                            "instruction_noise", "augment", "lr_schedule", "warmup_steps", "compile")},
-              "eval_instructions": args.eval_instructions, "candidates": args.candidates, "plan_pace": args.plan_pace,
+              "eval_instructions": args.eval_instructions, "env": args.env, "candidates": args.candidates, "plan_pace": args.plan_pace,
               "sampler": args.sampler, "runs": runs,
               "vae": json.loads((w / "vae" / "final" / "metrics.json").read_text()),
               "chains": args.chains, "evaluations": args.evaluations, "bound_chains": bounds if refs else None,

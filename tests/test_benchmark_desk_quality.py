@@ -128,3 +128,38 @@ def test_several_evaluations_report_their_means_and_keep_seed_0s_chains(tmp_path
     r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(tmp_path / "none"), "--work", str(tmp_path / "w"),
                         "--evaluations", "0"], capture_output=True, text=True)
     assert r.returncode == 2 and "--evaluations 0" in r.stderr and not (tmp_path / "w").exists()
+
+
+def test_evaluations_go_to_the_env_asked_for_each_into_its_own_folder(tmp_path, monkeypatch):
+    import argparse
+
+    bench = _bench(monkeypatch)
+    base = dict(work=tmp_path, chains=100, bound_chains=None, evaluations=2, candidates=1, plan_pace="policy",
+                sampler=None, eval_instructions="calvin", bounds="run")
+    on_desk = bench.evaluation_commands(argparse.Namespace(env="desk", **base), ["el3dd"], ["el3dd"], "policy")
+    on_calvin = bench.evaluation_commands(argparse.Namespace(env="calvin", **base), ["el3dd"], ["el3dd"], "policy")
+    assert on_desk[:2] == ("-calvin", "-calvin")  # the folders of the reports before --env
+    assert on_calvin[:2] == ("-calvin-on-calvin", "-calvin-on-calvin")
+    for (_, _, cmds), env in ((on_desk, "desk"), (on_calvin, "calvin")):
+        assert len(cmds) == 4  # two evaluations of the policy, then the expert and random bounds
+        assert all(c[c.index("--env") + 1] == env for c in cmds)
+        assert [c[2] for c in cmds[2:]] == ["expert", "random"]
+        outs = [c[c.index("--out") + 1] for c in cmds]
+        assert len(set(outs)) == 4
+    assert {Path(c[c.index("--out") + 1]).name for c in on_calvin[2]} == {
+        "eval-el3dd-calvin-on-calvin", "eval-el3dd-calvin-on-calvin-seed1", "eval-expert-calvin-on-calvin",
+        "eval-random-calvin-on-calvin"}
+
+
+def test_env_calvin_without_calvin_env_is_refused_before_any_work(tmp_path):
+    pytest.importorskip("el3dd_core")
+    try:
+        import calvin_env  # noqa: F401
+        pytest.skip("calvin_env is installed")
+    except ImportError:
+        pass
+    work = tmp_path / "work"
+    r = subprocess.run([sys.executable, str(SCRIPT), "--data", str(tmp_path / "none"), "--work", str(work), "--env", "calvin"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--env calvin" in r.stderr and "Traceback" not in r.stderr
+    assert not work.exists()
