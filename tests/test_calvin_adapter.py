@@ -161,3 +161,30 @@ def test_a_task_the_oracle_does_not_know_is_one_line(tmp_path, monkeypatch, calv
     with pytest.raises(EnvError, match=r"does not know 1 of CALVIN's 34 tasks \(open_drawer\)"):
         adapter.check_calvin()
     assert "task oracle does not know 1 of CALVIN's 34 tasks (open_drawer)" in _evaluate_cli(tmp_path)
+
+
+def test_building_calvin_env_keeps_its_dependencies_warnings_off_stderr():
+    """hydra's migration warnings and gym's notice, once per worker, used to fill the user's terminal."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", "from el3dd_core.evaluation.calvin_adapter import CalvinEvalEnv, check_calvin\n"
+                        "check_calvin(None); env = CalvinEvalEnv(); env.close(); print('built')"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "built" in r.stdout, r.stderr[-2000:]
+    for noise in ("Warning", "Gym has been unmaintained", "version_base"):
+        assert noise not in r.stderr, r.stderr
+
+
+def test_an_error_while_building_quietly_still_says_what_the_dependencies_said():
+    import sys
+    import warnings
+
+    from el3dd_core.evaluation.calvin_adapter import _quietly
+
+    with pytest.raises(RuntimeError) as info:
+        with _quietly():
+            warnings.warn("ignored")
+            print("the library's own words", file=sys.stderr)
+            raise RuntimeError("failed")
+    assert "the library's own words" in "".join(getattr(info.value, "__notes__", []))

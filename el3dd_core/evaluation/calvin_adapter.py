@@ -17,10 +17,16 @@ calvin_env is a git repository, not a package on the registry; a user installs i
   the robot's pedestal into pybullet client 0, not its own (``_add_base_cylinder``); and after
   ``close()`` its ``__del__`` disconnects again, which can kill a newer physics client that reused
   the id.
+
+calvin_env's dependencies talk while it is built (hydra's migration warnings, gym's notice that it is
+unmaintained); ``_quietly`` keeps that off the user's terminal, once per worker, and lets errors through.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -37,12 +43,29 @@ EVAL_SCENE = "D"  # CALVIN evaluates on scene D (task_D_D, task_ABC_D); CALVIN_S
 TASKS_FILE = Path("conf") / "tasks" / "new_playtable_tasks.yaml"
 
 
+@contextlib.contextmanager
+def _quietly():
+    """Building calvin_env without its dependencies' warnings and notices on stderr; an exception still
+    propagates, with what they said attached as a note."""
+    said = io.StringIO()
+    with warnings.catch_warnings(), contextlib.redirect_stderr(said):
+        warnings.simplefilter("ignore")
+        try:
+            yield
+        except BaseException as e:
+            if said.getvalue().strip():
+                e.add_note(said.getvalue().strip())
+            raise
+
+
 def require_calvin_env():
     """-> calvin_env's install root (the git clone installed with -e), which holds conf/ and data/."""
     try:
-        import calvin_env  # noqa: F401
-        import hydra  # noqa: F401
-        import omegaconf  # noqa: F401
+        with _quietly():
+            import calvin_env  # noqa: F401
+            import gym  # noqa: F401  (calvin_env's envs import it; its notice goes with the rest)
+            import hydra  # noqa: F401
+            import omegaconf  # noqa: F401
     except ImportError as e:
         raise EnvError(f"{INSTALL_HINT} ({e})") from None
     import calvin_env
@@ -105,7 +128,8 @@ def check_calvin(calvin_config: str | None = None) -> Path:
     -> calvin_env's root."""
     root = require_calvin_env()
     _check_root(root)
-    _load_config(calvin_config, root)
+    with _quietly():
+        _load_config(calvin_config, root)
     _load_tasks(root)
     return root
 
@@ -175,13 +199,15 @@ class CalvinEvalEnv:
         import hydra
         from omegaconf import open_dict
 
-        import calvin_env.envs.play_table_env as pte
-        import calvin_env.robot.robot as calvin_robot
+        with _quietly():
+            import calvin_env.envs.play_table_env as pte
+            import calvin_env.robot.robot as calvin_robot
 
         pte.get_git_commit_hash = lambda *_: "unknown"  # fails outside a git clone
         calvin_robot.Robot.add_base_cylinder = _add_base_cylinder  # into the env's own physics client
         _check_root(root)
-        cfg = _load_config(calvin_config, root)
+        with _quietly():
+            cfg = _load_config(calvin_config, root)
         tasks_cfg = _load_tasks(root)
         with open_dict(cfg):
             for cam in [c for c in cfg.cameras if c not in ("static", "gripper")]:
@@ -193,8 +219,9 @@ class CalvinEvalEnv:
             cfg.env.robot_cfg.data_path = str(root / "data") if "data_path" in cfg.env.robot_cfg else None
             if cfg.env.robot_cfg.data_path is None:
                 del cfg.env.robot_cfg.data_path
-        self.env = hydra.utils.instantiate(cfg.env, show_gui=False, use_vr=False, use_scene_info=True, use_egl=False)
-        self.oracle = hydra.utils.instantiate(tasks_cfg)
+        with _quietly():
+            self.env = hydra.utils.instantiate(cfg.env, show_gui=False, use_vr=False, use_scene_info=True, use_egl=False)
+            self.oracle = hydra.utils.instantiate(tasks_cfg)
         self.cameras = tuple(c.name for c in self.env.cameras)
         self._info = None
         self._world = None
