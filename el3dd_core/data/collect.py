@@ -147,6 +147,17 @@ def make_collect_env(cfg: CollectConfig):
     return make_env(cfg.env, cfg.calvin_config)
 
 
+def _until_given_up(actions):
+    """The expert's actions until it finds the scene does not allow the task (a planned block fell off the
+    table): the subtask then fails, and the episode ends there, as after any failed subtask."""
+    from el3dd_core.sim.expert import ExpertGaveUp
+
+    try:
+        yield from actions
+    except ExpertGaveUp:
+        return
+
+
 def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
     """Roll out episode ``index`` and write its frames; returns its metadata (also saved). ``env``: an
     evaluation env of ``cfg.env`` to reuse (one is built and closed otherwise)."""
@@ -175,7 +186,7 @@ def record_episode(out: Path, cfg: CollectConfig, index: int, env=None) -> dict:
             """Record and execute up to ``budget`` actions; (steps, the last frame that left the task done)."""
             nonlocal frame, obs
             steps, last_done, previous = 0, None, None
-            for action in actions:
+            for action in _until_given_up(actions):
                 if steps >= budget:
                     break
                 if cfg.segment_end == "motion" and last_done is not None and _holds(action, previous):

@@ -106,9 +106,12 @@ class ExpertAgent:
         self.last = None
 
     def act(self, observe: Observe):
+        from el3dd_core.sim.expert import ExpertGaveUp
+
         try:
             self.last = next(self.actions)
-        except StopIteration:  # script finished without success: hold still
+        except (StopIteration, ExpertGaveUp):  # script finished without success, or the scene does not allow it: hold still
+            self.actions = iter(())
             if self.last is None:
                 w = self.world  # hold the commanded pose (a relative zero would be relative to another target on calvin_env)
                 self.last = (np.array(w.target_pos), np.array(w.target_euler), (w.gripper_action,))

@@ -44,6 +44,11 @@ def grasp_yaw(block_yaw: float) -> float:
     return min(candidates, key=lambda y: abs(y - NEUTRAL_YAW))
 
 
+class ExpertGaveUp(RuntimeError):
+    """The scene no longer allows the task as the chain planned it: a block the plan puts on the table has
+    fallen to the floor, say. The task fails like any other; the chain's plan was symbolic, the world is not."""
+
+
 class Expert:
     """``run(env, task)`` executes one task; ``actions(env, task)`` yields its absolute actions."""
 
@@ -231,7 +236,7 @@ class Expert:
             held = self.held_block()
             others = [c for c in ("red", "blue", "pink") if c != held and self._on_table(c)]
             if not others:
-                raise RuntimeError(f"stack_block: no block rests on the table besides the held {held}")
+                raise ExpertGaveUp(f"stack_block: no block rests on the table besides the held {held}")
             pos, _ = self.block(others[0])
             yield from self.place_at(pos + [0, 0, 0.044])
         elif task == "unstack_block":
@@ -258,7 +263,7 @@ class Expert:
             contacts = {u for u, _ in b.contacts}
             if contacts & uids and not (contacts - uids - {snap.robot_uid}):
                 return color
-        raise RuntimeError("no stacked block to unstack")
+        raise ExpertGaveUp("unstack_block: no stacked block to unstack")
 
     def _free_table_spot(self) -> np.ndarray:
         snap = self.env.snapshot()
@@ -286,7 +291,10 @@ class Expert:
         return min(clear, key=lambda p: abs(p[0] - spot[0]))
 
     def push_into_drawer(self) -> Iterator[tuple]:
-        color = next(c for c in ("red", "blue", "pink") if self._on_table(c))
+        on_table = [c for c in ("red", "blue", "pink") if self._on_table(c)]
+        if not on_table:
+            raise ExpertGaveUp("push_into_drawer: no block rests on the table")
+        color = on_table[0]
         pos, _ = self.block(color)
         cx, half = self.geo.drawer_floor[0], self.geo.drawer_x_half
         target_x = np.clip(pos[0], cx - half, cx + half)
