@@ -105,6 +105,11 @@ def train_command(args: argparse.Namespace, name: str, el3dd: list[str]) -> list
             + budget + sets + extra + resume)
 
 
+def bound_names(args: argparse.Namespace) -> list[str]:
+    """The bounds evaluated beside the policies: the scripted expert and uniform random actions, or none."""
+    return ["expert", "random"] if args.bounds == "run" else []
+
+
 def evaluation_commands(args: argparse.Namespace, names: list[str], el3dd: list[str], pace) -> tuple[str, str, list[list[str]]]:
     """The evaluate commands, policies first and then the bounds, each into its own folder under ``args.work``:
     returns the policies' folder suffix, the bounds' suffix and the commands. Folders name what differs from
@@ -120,10 +125,9 @@ def evaluation_commands(args: argparse.Namespace, names: list[str], el3dd: list[
                      "--candidates", str(args.candidates), "--seed", str(seed),
                      "--out", str(eval_folder(w, name, suffix, seed))] + options
             for name in names for seed in range(args.evaluations)]
-    if args.bounds == "run":
-        cmds += [el3dd + ["evaluate", ref, "--chains", str(args.bound_chains or args.chains), "--workers", "2",
-                          "--instructions", args.eval_instructions, "--env", args.env, "--out", str(w / f"eval-{ref}{told}")]
-                 for ref in ("expert", "random")]
+    cmds += [el3dd + ["evaluate", ref, "--chains", str(args.bound_chains or args.chains), "--workers", "2",
+                      "--instructions", args.eval_instructions, "--env", args.env, "--out", str(w / f"eval-{ref}{told}")]
+             for ref in bound_names(args)]
     return suffix, told, cmds
 
 
@@ -234,7 +238,7 @@ def main() -> None:
     suffix, told, cmds = evaluation_commands(args, names, el3dd, pace)
     for cmd in cmds:  # one after the other, two workers each
         _run_all([cmd], dict(os.environ))
-    refs = ["expert", "random"] if args.bounds == "run" else []
+    refs = bound_names(args)
     bounds = args.bound_chains or args.chains
     runs = {name: trained_config(w / name) for name in names}
     first = runs[names[0]]["training"]
