@@ -149,6 +149,10 @@ def test_evaluations_go_to_the_env_asked_for_each_into_its_own_folder(tmp_path, 
     assert {Path(c[c.index("--out") + 1]).name for c in on_calvin[2]} == {
         "eval-el3dd-calvin-on-calvin", "eval-el3dd-calvin-on-calvin-seed1", "eval-expert-calvin-on-calvin",
         "eval-random-calvin-on-calvin"}
+    skipped = argparse.Namespace(env="desk", **{**base, "bounds": "skip"})
+    assert bench.bound_names(skipped) == []
+    assert [c[2] for c in bench.evaluation_commands(skipped, ["el3dd"], ["el3dd"], "policy")[2]] == [
+        str(tmp_path / "el3dd")] * 2  # --bounds skip: the policy's two evaluations only
 
 
 def test_env_calvin_without_calvin_env_is_refused_before_any_work(tmp_path):
