@@ -82,13 +82,29 @@ def read_seed_report(path: Path, policy: str) -> dict:
         raise SystemExit(f"{path}: not a desk_quality report with {policy}'s results ({e})") from None
 
 
+# Per-run training settings that name the hour rather than the recipe: its seed and the folder of its VAE.
+RUN_SPECIFIC = {"seed", "vae"}
+
+
+def recipe_setting(key: str, value):
+    """A report's setting as far as it belongs to the recipe: each run's ``training`` in ``runs`` (its
+    ``train_config.json``) without the seed and the VAE's folder, which differ between hours of one recipe."""
+    if key != "runs" or not isinstance(value, dict):
+        return value
+    return {name: {part: ({k: v for k, v in cfg.items() if k not in RUN_SPECIFIC}
+                          if part == "training" and isinstance(cfg, dict) else cfg)
+                   for part, cfg in run.items()} if isinstance(run, dict) else run
+            for name, run in value.items()}
+
+
 def check_one_recipe(paths: list[Path], runs: list[dict], may_differ: frozenset[str] = frozenset()) -> list[str]:
     """Stop when two reports differ in a setting not in ``may_differ``; -> the settings only some reports record
     (older ones)."""
     reports = [r["report"] for r in runs]
     common = set.intersection(*(set(r) for r in reports)) - MEASURED - may_differ
     for key in sorted(common):
-        if any(r[key] != reports[0][key] for r in reports[1:]):
+        first = recipe_setting(key, reports[0][key])
+        if any(recipe_setting(key, r[key]) != first for r in reports[1:]):
             values = ", ".join(f"{p.name}: {r['report'][key]!r}" for p, r in zip(paths, runs))
             raise SystemExit(f"not one recipe: {key} differs ({values})")
     seeds = [r["train_seed"] for r in runs]

@@ -131,6 +131,21 @@ def test_reports_averaging_more_evaluations_are_the_same_recipe(bench, tmp_path)
     assert [r["evaluations"] for r in s["runs"]] == [1, 3] and s["seeds"] == 2
 
 
+def _runs(seed: int, vae: str, lr: float = 6e-4) -> dict:
+    """desk_quality.py's ``runs``: each policy's train_config.json, which records its seed and its VAE's folder."""
+    return {"el3dd": {"training": {"seed": seed, "vae": vae, "lr": lr}, "policy": {"plan_pace": 0.012}}}
+
+
+def test_hours_differ_in_their_runs_seed_and_vae_folder_only(bench, tmp_path):
+    """Each run's recorded training config names its own seed and VAE folder: still one recipe."""
+    a = _report(tmp_path / "a.json", 0, [0.6, 0.4, 0.2, 0.1, 0.0], runs=_runs(0, "/w/q0/vae"))
+    b = _report(tmp_path / "b.json", 1, [0.8, 0.6, 0.3, 0.2, 0.1], runs=_runs(1, "/w/q1/vae"))
+    assert bench.summarize_seeds([a, b])["seeds"] == 2
+    c = _report(tmp_path / "c.json", 2, [0.7, 0.5, 0.3, 0.1, 0.1], runs=_runs(2, "/w/q2/vae", lr=1.2e-3))
+    r = _run_seeds(a, c)
+    assert r.returncode != 0 and "runs differs" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_settings_named_may_differ_are_listed_per_report_and_others_still_refused(tmp_path):
     """Hours stopped at step counts matched to another frame's hours: one recipe but for where they stopped."""
     a = _report(tmp_path / "a.json", 0, [0.6, 0.4, 0.2, 0.1, 0.0], steps=13000)
