@@ -86,15 +86,11 @@ def read_seed_report(path: Path, policy: str) -> dict:
 RUN_SPECIFIC = {"seed", "vae"}
 
 
-def recipe_setting(key: str, value):
-    """A report's setting as far as it belongs to the recipe: each run's ``training`` in ``runs`` (its
-    ``train_config.json``) without the seed and the VAE's folder, which differ between hours of one recipe."""
-    if key != "runs" or not isinstance(value, dict):
-        return value
-    return {name: {part: ({k: v for k, v in cfg.items() if k not in RUN_SPECIFIC}
-                          if part == "training" and isinstance(cfg, dict) else cfg)
-                   for part, cfg in run.items()} if isinstance(run, dict) else run
-            for name, run in value.items()}
+def run_settings(runs: dict) -> dict:
+    """``runs`` (each policy's train_config.json) as {"el3dd.training.lr": value, ...}, without the settings
+    that differ between hours of one recipe (``RUN_SPECIFIC`` under ``training``)."""
+    return {f"{name}.{part}.{k}": v for name, run in runs.items() for part, cfg in run.items()
+            for k, v in cfg.items() if not (part == "training" and k in RUN_SPECIFIC)}
 
 
 def check_one_recipe(paths: list[Path], runs: list[dict], may_differ: frozenset[str] = frozenset()) -> list[str]:
@@ -103,8 +99,13 @@ def check_one_recipe(paths: list[Path], runs: list[dict], may_differ: frozenset[
     reports = [r["report"] for r in runs]
     common = set.intersection(*(set(r) for r in reports)) - MEASURED - may_differ
     for key in sorted(common):
-        first = recipe_setting(key, reports[0][key])
-        if any(recipe_setting(key, r[key]) != first for r in reports[1:]):
+        if key == "runs":  # name the run setting that differs, not the whole record
+            flat = [run_settings(r[key]) for r in reports]
+            for sub in sorted(set().union(*flat)):
+                if any(f.get(sub) != flat[0].get(sub) for f in flat[1:]):
+                    values = ", ".join(f"{p.name}: {f.get(sub)!r}" for p, f in zip(paths, flat))
+                    raise SystemExit(f"not one recipe: runs differs in {sub} ({values})")
+        elif any(r[key] != reports[0][key] for r in reports[1:]):
             values = ", ".join(f"{p.name}: {r['report'][key]!r}" for p, r in zip(paths, runs))
             raise SystemExit(f"not one recipe: {key} differs ({values})")
     seeds = [r["train_seed"] for r in runs]
